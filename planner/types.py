@@ -136,6 +136,24 @@ class LanePath:
         s = float(self.s[i] + u[i] * (self.s[i + 1] - self.s[i]))
         return s, lateral, i
 
+    def project_many(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorised `project` for points xy (P, 2): arc lengths (P,), lateral offsets (P,),
+        and lane widths (P,) at the projections."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        p0, seg = self.points[:-1], np.diff(self.points, axis=0)  # (S, 2)
+        seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-12)
+        rel = xy[:, None, :] - p0[None, :, :]  # (P, S, 2)
+        u = np.clip(np.einsum("psk,sk->ps", rel, seg) / seg_len2, 0.0, 1.0)
+        foot = p0[None] + u[..., None] * seg[None]
+        d2 = np.sum((foot - xy[:, None, :]) ** 2, axis=-1)
+        i = np.argmin(d2, axis=1)
+        rows = np.arange(xy.shape[0])
+        tangent = seg[i] / np.sqrt(seg_len2[i])[:, None]
+        normal_right = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+        lateral = np.einsum("pk,pk->p", xy - foot[rows, i], normal_right)
+        s = self.s[i] + u[rows, i] * (self.s[i + 1] - self.s[i])
+        return s, lateral, self.width_m[i]
+
     def sample(self, s_query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points (Q, 2) and headings (Q,) at arc lengths s_query (Q,), clamped to the path."""
         s_query = np.asarray(s_query, dtype=float)
@@ -242,6 +260,7 @@ class PlanStatus(str, enum.Enum):
     FALLBACK_SHIFTED = "fallback_shifted"  # solver failed / over budget: previous plan, shifted
     FALLBACK_BRAKE = "fallback_brake"  # no usable previous plan: a braking trajectory
     INVALID_INPUT = "invalid_input"  # e.g. NaN ego state: braking trajectory, input named in stats
+    COMMAND_INFEASIBLE = "command_infeasible"  # command asks for a lane that does not exist: lane kept, plan solved
 
 
 @dataclass(frozen=True)

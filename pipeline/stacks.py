@@ -1,0 +1,115 @@
+"""Stacks: named compositions of obstacle source -> planner -> smoother -> controller.
+
+Each stack is an Agent the closed-loop runner drives. Stacks that read ground truth say so in
+their name (`mpc-gt`) or are documented baselines (`idm`: a privileged rule-based driver).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from planner.control import ControllerConfig, TrajectoryController
+from planner.idm import IdmConfig, IdmPlanner
+from planner.types import Planner, PlanStatus, Trajectory
+from pipeline.convert import ground_truth_obstacles, planning_input
+from sims.runner import EpisodeInfo
+from sims.types import AgentOutput, Control, Observation, PlannedPath
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """obstacle_range_m: obstacles farther than this are ignored [m];
+    forecast_horizon_s: length of obstacle forecasts [s]; path_ahead_m / path_behind_m: lane
+    geometry sampled around the ego [m]."""
+
+    obstacle_range_m: float = 80.0
+    forecast_horizon_s: float = 3.0
+    path_ahead_m: float = 120.0
+    path_behind_m: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("obstacle_range_m", "forecast_horizon_s", "path_ahead_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"run.{name} must be > 0")
+        if self.path_behind_m < 0:
+            raise ValueError("run.path_behind_m must be >= 0")
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """The whole stack's configuration (configs/stack/default.toml)."""
+
+    run: RunConfig = field(default_factory=RunConfig)
+    idm: IdmConfig = field(default_factory=IdmConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+
+def planned_path(traj: Trajectory) -> PlannedPath:
+    return PlannedPath(traj.t_s, traj.x, traj.y, traj.heading, traj.speed)
+
+
+class PlannerAgent:
+    """Drives a Planner on obstacles from `obstacle_fn` (ground truth or a tracker)."""
+
+    def __init__(
+        self,
+        name: str,
+        planner: Planner,
+        config: StackConfig,
+        privileged: bool,
+        smoother: Callable[[Trajectory, float], Trajectory] | None = None,
+    ) -> None:
+        self.name = name
+        self.planner = planner
+        self.config = config
+        self.privileged = privileged
+        self.needs_sensors = False
+        self.smoother = smoother
+        self.controller = TrajectoryController(config.controller)
+        self._last_control = (0.0, 0.0)
+
+    def reset(self, info: EpisodeInfo) -> None:
+        self.planner.reset()
+        self._last_control = (0.0, 0.0)
+
+    def obstacles(self, obs: Observation):
+        return ground_truth_obstacles(obs, self.config.run.obstacle_range_m, self.config.run.forecast_horizon_s)
+
+    def act(self, obs: Observation) -> AgentOutput:
+        run = self.config.run
+        latency: dict[str, float] = {}
+        t0 = time.perf_counter()
+        obstacles = self.obstacles(obs)
+        pin = planning_input(obs, obstacles, self._last_control, run.path_ahead_m, run.path_behind_m)
+        t1 = time.perf_counter()
+        result = self.planner.plan(pin)
+        t2 = time.perf_counter()
+        latency["planner"] = 1e3 * (t2 - t1)
+        traj = result.trajectory
+        if self.smoother is not None:
+            traj = self.smoother(traj, obs.ego.speed)
+            latency["smoothing"] = 1e3 * (time.perf_counter() - t2)
+        accel, steer = self.controller.control(pin.ego, traj)
+        self._last_control = (accel, steer)
+        events = () if pin.command_feasible else ("command_infeasible",)
+        if result.status != PlanStatus.OK:
+            events = events + (f"planner:{result.status.value}:{result.stats.reason}",)
+        return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events)
+
+
+STACK_NAMES = ("idm",)
+
+
+class UnknownStackError(ValueError):
+    pass
+
+
+def build_stack(name: str, config: StackConfig):
+    """The Agent for a stack name."""
+    if name == "idm":
+        return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True)
+    raise UnknownStackError(f"unknown stack '{name}' (known: {', '.join(STACK_NAMES)})")

@@ -1,0 +1,85 @@
+"""Trajectory tracking: turn a planned trajectory into (acceleration, steering) for one frame.
+
+Pure pursuit on the planned path for steering (with the simulator's slip-angle model inverted),
+feed-forward acceleration plus proportional speed feedback for throttle. Stateless.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.types import EgoState, Trajectory
+
+WHEELBASE_M = 5.0  # highway-env: LENGTH, centre of gravity at mid-length
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """lookahead = max(min_lookahead_m, lookahead_time_s * speed); speed_gain [1/s];
+    limits as the simulator's ranges [m/s^2], [rad]."""
+
+    min_lookahead_m: float = 6.0
+    lookahead_time_s: float = 0.9
+    speed_gain: float = 1.5
+    accel_max_mps2: float = 5.0
+    steer_max_rad: float = float(np.pi / 4)
+
+    def __post_init__(self) -> None:
+        for name in ("min_lookahead_m", "lookahead_time_s", "speed_gain", "accel_max_mps2", "steer_max_rad"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"controller.{name} must be > 0")
+
+
+def steering_for_curvature(curvature: float) -> float:
+    """Front-wheel angle [rad] whose steady-state path curvature [1/m] is `curvature` under
+    highway-env's model: yaw rate = v sin(beta) / (L/2), path heading psi + beta, beta = atan(tan(delta)/2).
+    For the CoG path, curvature = 2 sin(beta) / L, so beta = asin(kappa L / 2), delta = atan(2 tan beta)."""
+    s = float(np.clip(curvature * WHEELBASE_M / 2.0, -0.99, 0.99))
+    beta = np.arcsin(s)
+    return float(np.arctan(2.0 * np.tan(beta)))
+
+
+def pure_pursuit_steering(x: float, y: float, heading: float, target_xy: np.ndarray) -> float:
+    """Steering that drives the CoG on a circular arc through target_xy."""
+    dx, dy = target_xy[0] - x, target_xy[1] - y
+    c, s = np.cos(heading), np.sin(heading)
+    local_x = c * dx + s * dy
+    local_y = -s * dx + c * dy
+    dist2 = max(local_x * local_x + local_y * local_y, 1e-6)
+    curvature = 2.0 * local_y / dist2
+    return steering_for_curvature(curvature)
+
+
+class TrajectoryController:
+    """Tracks a Trajectory: `control(ego, trajectory) -> (acceleration [m/s^2], steering [rad])`."""
+
+    def __init__(self, config: ControllerConfig | None = None) -> None:
+        self.config = config or ControllerConfig()
+
+    def control(self, ego: EgoState, trajectory: Trajectory) -> tuple[float, float]:
+        cfg = self.config
+        pts = np.stack([trajectory.x, trajectory.y], axis=1)
+        # Target: the first trajectory point beyond the lookahead distance along the path.
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(seg)])
+        lookahead = max(cfg.min_lookahead_m, cfg.lookahead_time_s * max(ego.speed, 0.0))
+        if arc[-1] < 1e-3:
+            steer = 0.0
+        else:
+            if arc[-1] < lookahead:
+                # A short (slow) plan: aim past its end along its final heading.
+                extra = lookahead - arc[-1]
+                target = pts[-1] + extra * np.array([np.cos(trajectory.heading[-1]), np.sin(trajectory.heading[-1])])
+            else:
+                target = np.array([np.interp(lookahead, arc, pts[:, 0]), np.interp(lookahead, arc, pts[:, 1])])
+            steer = pure_pursuit_steering(ego.x, ego.y, ego.heading, target)
+        dt = trajectory.dt_s
+        # Feed-forward the planned acceleration of the next interval, correct the speed error one step ahead.
+        v_ref = float(np.interp(dt, trajectory.t_s, trajectory.speed))
+        a_ff = float(trajectory.acceleration[0])
+        accel = a_ff + cfg.speed_gain * (v_ref - ego.speed)
+        accel = float(np.clip(accel, -cfg.accel_max_mps2, cfg.accel_max_mps2))
+        steer = float(np.clip(steer, -cfg.steer_max_rad, cfg.steer_max_rad))
+        return accel, steer
