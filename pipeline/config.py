@@ -101,7 +101,10 @@ def from_dict(cls, data: dict, prefix: str = ""):
     except ConfigError:
         raise
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{prefix + ': ' if prefix else ''}{exc}") from None
+        message = str(exc)
+        if prefix and not message.startswith(prefix):
+            message = f"{prefix}: {message}"
+        raise ConfigError(message) from None
 
 
 def to_dict(obj) -> dict:

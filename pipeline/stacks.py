@@ -98,6 +98,8 @@ class PlannerAgent:
         events = () if pin.command_feasible else ("command_infeasible",)
         if result.status != PlanStatus.OK:
             events = events + (f"planner:{result.status.value}:{result.stats.reason}",)
+        elif result.stats.reason:
+            events = events + tuple(f"planner:{part.strip()}" for part in result.stats.reason.split(";"))
         return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events)
 
 
@@ -106,6 +108,11 @@ STACK_NAMES = ("idm",)
 
 class UnknownStackError(ValueError):
     pass
+
+
+def validate_stack_name(name: str) -> None:
+    if name not in STACK_NAMES:
+        raise UnknownStackError(f"unknown stack '{name}' (known: {', '.join(STACK_NAMES)})")
 
 
 def build_stack(name: str, config: StackConfig):

@@ -147,7 +147,7 @@ class IdmPlanner:
         stop_s = self._conflict_time(traj, obstacles)
         if stop_s is not None:
             traj = self._rollout(ego, target, pin.current_lane if changing else None, obstacles, stop_at_time=stop_s, reference_traj=traj)
-            reason = (reason + "; " if reason else "") + f"yielding to predicted conflict at {stop_s:.1f} s"
+            reason = (reason + "; " if reason else "") + "yielding to a predicted crossing conflict"
         return PlanResult(PlanStatus.OK, traj, PlanStats(iterations=1, reason=reason, solver="idm"))
 
     def _speed_cap(self, path: LanePath, s: float, v: float) -> float:

@@ -1,0 +1,132 @@
+"""`egoflow evaluate`: run a stack over scenarios x seeded episodes, resumably, in parallel.
+
+Everything is validated before the output folder is touched; each finished episode lands in
+episodes.jsonl (atomically) with its trace; summary.json and report.html are written at the end.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from pipeline.config import ConfigError, load, to_dict
+from pipeline.results import EpisodeLog, episode_key, episode_summary, episode_trace, summarize, write_json
+from pipeline.stacks import StackConfig, build_stack, validate_stack_name
+from sims.runner import run_episode
+from sims.scenarios import FREQUENCY_HZ, get_scenario
+
+DEFAULT_STACK_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "stack" / "default.toml"
+
+
+@dataclass(frozen=True)
+class EvaluateRequest:
+    stack: str
+    scenarios: tuple[str, ...]
+    episodes: int
+    seed: int
+    out: Path
+    workers: int = 1
+    config_path: Path | None = None
+    overrides: tuple[str, ...] = ()
+    ray_address: str | None = None
+    max_steps: int | None = None
+
+
+def load_stack_config(path: Path | None, overrides: tuple[str, ...]) -> StackConfig:
+    if path is None and DEFAULT_STACK_CONFIG.is_file():
+        path = DEFAULT_STACK_CONFIG
+    return load(StackConfig, path, list(overrides))
+
+
+def validate(req: EvaluateRequest) -> StackConfig:
+    """Every argument checked before anything is written; raises ValueError naming the problem."""
+    validate_stack_name(req.stack)
+    if not req.scenarios:
+        raise ValueError("--scenario: give at least one scenario")
+    for name in req.scenarios:
+        get_scenario(name)
+    if len(set(req.scenarios)) != len(req.scenarios):
+        raise ValueError("--scenario: a scenario is listed twice")
+    if req.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1; got {req.episodes}")
+    if req.seed < 0:
+        raise ValueError(f"--seed must be >= 0; got {req.seed}")
+    if req.workers < 1:
+        raise ValueError(f"--workers must be >= 1; got {req.workers}")
+    if req.max_steps is not None and req.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1; got {req.max_steps}")
+    if req.out.exists() and not req.out.is_dir():
+        raise ValueError(f"--out {req.out} exists and is not a folder")
+    config = load_stack_config(req.config_path, req.overrides)
+    build_stack(req.stack, config)  # fails early on a stack that cannot be built (e.g. missing checkpoint)
+    return config
+
+
+def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: int | None):
+    """One episode (runs in a worker process)."""
+    agent = build_stack(stack, config)
+    record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=getattr(agent, "sensor_fn", None), max_steps=max_steps, stack_name=stack)
+    return episode_summary(record), episode_trace(record)
+
+
+def run_evaluate(req: EvaluateRequest, progress: bool = True) -> dict:
+    config = validate(req)
+    req.out.mkdir(parents=True, exist_ok=True)
+    log = EpisodeLog(req.out)
+    done = log.keys()
+    jobs = [
+        (req.stack, scenario, req.seed + e)
+        for scenario in req.scenarios
+        for e in range(req.episodes)
+        if episode_key(scenario, req.seed + e, req.stack) not in done
+    ]
+    bar = tqdm(total=len(jobs), desc=f"evaluate {req.stack}", unit="episode", disable=not progress)
+    if req.ray_address is not None:
+        _run_ray(req, config, jobs, log, bar)
+    elif req.workers == 1 or len(jobs) <= 1:
+        for stack, scenario, seed in jobs:
+            summary, trace = _job(stack, scenario, seed, config, req.max_steps)
+            log.append(summary, trace)
+            bar.update(1)
+            bar.set_postfix_str(f"{scenario} s{seed}: {summary['end_reason']}")
+    else:
+        ctx = mp.get_context("spawn")  # torch and forked threads do not mix
+        with cf.ProcessPoolExecutor(max_workers=req.workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_job, *job, config, req.max_steps): job for job in jobs}
+            for fut in cf.as_completed(futures):
+                summary, trace = fut.result()
+                log.append(summary, trace)
+                bar.update(1)
+                bar.set_postfix_str(f"{summary['scenario']} s{summary['seed']}: {summary['end_reason']}")
+    bar.close()
+    wanted = {episode_key(s, req.seed + e, req.stack) for s in req.scenarios for e in range(req.episodes)}
+    episodes = sorted(
+        (e for e in log.episodes if episode_key(e["scenario"], e["seed"], e["stack"]) in wanted),
+        key=lambda e: (req.scenarios.index(e["scenario"]), e["seed"]),
+    )
+    summary = summarize(req.out, episodes, req.stack, list(req.scenarios), req.seed, req.episodes, 1.0 / FREQUENCY_HZ, to_dict(config))
+    write_json(req.out / "summary.json", summary)
+    from pipeline.report import markdown_table, write_report
+
+    (req.out / "summary.md").write_text(markdown_table(summary) + "\n")
+    write_report(req.out, summary, episodes)
+    return summary
+
+
+def _run_ray(req: EvaluateRequest, config: StackConfig, jobs, log: EpisodeLog, bar) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--ray-address needs ray: pip install 'egoflow[dist]'") from None
+    ray.init(address=req.ray_address, ignore_reinit_error=True, log_to_driver=False)
+    remote = ray.remote(_job)
+    pending = [remote.remote(*job, config, req.max_steps) for job in jobs]
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        summary, trace = ray.get(ready[0])
+        log.append(summary, trace)
+        bar.update(1)

@@ -1,0 +1,249 @@
+"""Result files of `evaluate` / `demo`: episodes.jsonl (atomic, resumable), per-episode traces,
+summary.json. See DESIGN.md for the contract."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import tempfile
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from sims.metrics import EPISODE_METRICS, aggregate, command_responses
+from sims.runner import EpisodeRecord
+
+LATENCY_STAGES = ("perception", "tracker", "planner", "smoothing", "total")
+TRACE_DIR = "traces"
+
+
+class ResultsError(ValueError):
+    pass
+
+
+def episode_key(scenario: str, seed: int, stack: str) -> str:
+    return f"{stack}__{scenario}__{seed}"
+
+
+def _finite_or_none(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _stage_stats(values: list[float]) -> dict:
+    if not values:
+        return {"median": None, "p95": None}
+    arr = np.asarray(values, dtype=float)
+    return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95))}
+
+
+def episode_summary(record: EpisodeRecord) -> dict:
+    """The episodes.jsonl object for one finished episode."""
+    metrics = {name: fn(record) for name, fn in EPISODE_METRICS.items()}
+    responses = command_responses(record)
+    latency = {}
+    for stage in LATENCY_STAGES:
+        latency[stage] = _stage_stats([f.latency_ms[stage] for f in record.frames if stage in f.latency_ms])
+    statuses: dict[str, int] = {}
+    for f in record.frames:
+        statuses[f.status] = statuses.get(f.status, 0) + 1
+    events: dict[str, int] = {}
+    for f in record.frames:
+        for e in f.events:
+            events[e] = events.get(e, 0) + 1
+    return {
+        "scenario": record.scenario,
+        "seed": record.seed,
+        "stack": record.stack,
+        "steps": len(record.frames),
+        "end_reason": record.end_reason,
+        "crashed": bool(metrics["crashed"]),
+        "crash_step": record.crash_step,
+        "offroad": bool(metrics["offroad"]),
+        "route_completion": float(metrics["route_completion"]),
+        "progress_m": float(metrics["progress_m"]),
+        "route_length_m": float(record.route_length_m),
+        "mean_speed": float(metrics["mean_speed"]),
+        "comfortable": bool(metrics["comfortable"]),
+        "comfort_violations": list(metrics["comfort_violations"]),
+        "min_ttc_s": _finite_or_none(float(metrics["min_ttc_s"])),
+        "driving_score": float(metrics["driving_score"]),
+        "distance_km": float(metrics["distance_km"]),
+        "commands": [
+            {
+                "command": r.command,
+                "step": r.step,
+                "clip_frames": r.clip_frames,
+                "response_frames": r.response_frames,
+                "complied": r.complied,
+            }
+            for r in responses
+        ],
+        "statuses": statuses,
+        "events": events,
+        "latency_ms": latency,
+    }
+
+
+def episode_trace(record: EpisodeRecord) -> dict[str, np.ndarray]:
+    """Compact arrays for plots, videos and exact latency statistics."""
+    frames = record.frames
+    n = len(frames)
+    k = max((len(f.others) for f in frames), default=0)
+    m = max(f.plan.t_s.size for f in frames) if frames else 0
+    ego = np.array([[f.ego.x, f.ego.y, f.ego.heading, f.ego.speed] for f in frames]) if frames else np.zeros((0, 4))
+    others = np.full((n, k, 6), np.nan)
+    plans = np.full((n, m, 2), np.nan)
+    for i, f in enumerate(frames):
+        for j, o in enumerate(f.others):
+            others[i, j] = (o.vehicle_id, o.x, o.y, o.heading, o.length, o.width)
+        plans[i, : f.plan.t_s.size, 0] = f.plan.x
+        plans[i, : f.plan.t_s.size, 1] = f.plan.y
+    trace = {
+        "ego": ego,
+        "others": others,
+        "plans": plans,
+        "control": np.array([[f.control.acceleration, f.control.steering] for f in frames]).reshape(n, 2),
+        "commands": np.array([f.command.kind.value for f in frames]),
+        "crashed": np.array([f.crashed for f in frames], dtype=bool),
+    }
+    for stage in LATENCY_STAGES + ("sensor",):
+        trace[f"latency_{stage}"] = np.array([f.latency_ms.get(stage, np.nan) for f in frames], dtype=float)
+    return trace
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: Path, obj) -> None:
+    _atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+
+
+class EpisodeLog:
+    """episodes.jsonl: one object per finished episode. Each append rewrites the file through a
+    temporary file and an atomic rename, so a crash leaves either the old or the new file, never a
+    torn line. A rerun into the same folder skips episodes already there."""
+
+    FILENAME = "episodes.jsonl"
+
+    def __init__(self, out_dir: Path) -> None:
+        self.path = Path(out_dir) / self.FILENAME
+        self.episodes: list[dict] = []
+        if self.path.exists():
+            for n, line in enumerate(self.path.read_text().splitlines(), 1):
+                if not line.strip():
+                    continue
+                try:
+                    self.episodes.append(json.loads(line))
+                except json.JSONDecodeError:
+                    raise ResultsError(f"{self.path}: line {n} is not valid JSON; move the file away to start over") from None
+
+    def keys(self) -> set[str]:
+        return {episode_key(e["scenario"], e["seed"], e["stack"]) for e in self.episodes}
+
+    def append(self, episode: dict, trace: dict[str, np.ndarray] | None = None) -> None:
+        if trace is not None:
+            # The trace lands first: an episode listed in the log always has its trace.
+            save_trace(self.path.parent, episode, trace)
+        self.episodes.append(episode)
+        data = "".join(json.dumps(e) + "\n" for e in self.episodes).encode()
+        _atomic_write_bytes(self.path, data)
+
+
+def trace_path(out_dir: Path, episode: dict) -> Path:
+    return Path(out_dir) / TRACE_DIR / f"{episode_key(episode['scenario'], episode['seed'], episode['stack'])}.npz"
+
+
+def save_trace(out_dir: Path, episode: dict, trace: dict[str, np.ndarray]) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **trace)
+    _atomic_write_bytes(trace_path(out_dir, episode), buf.getvalue())
+
+
+def load_trace(out_dir: Path, episode: dict) -> dict[str, np.ndarray] | None:
+    path = trace_path(out_dir, episode)
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except Exception as exc:
+        raise ResultsError(f"{path}: unreadable trace ({exc})") from None
+
+
+def package_versions() -> dict[str, str]:
+    names = ["egoflow", "highway-env", "gymnasium", "numpy", "scipy", "torch", "casadi", "osqp", "ruckig", "filterpy"]
+    out = {"python": platform.python_version()}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[str], seed: int, n_episodes: int, dt_s: float, config: dict) -> dict:
+    """summary.json: overall and per-scenario metrics, exact latency statistics from the traces."""
+    latency_samples: dict[str, list[float]] = {s: [] for s in LATENCY_STAGES}
+    for e in episodes:
+        trace = load_trace(out_dir, e)
+        if trace is None:
+            continue
+        for stage in LATENCY_STAGES:
+            arr = trace.get(f"latency_{stage}")
+            if arr is not None:
+                latency_samples[stage].extend(float(v) for v in arr if np.isfinite(v))
+    per_scenario = {}
+    for name in scenarios:
+        subset = [e for e in episodes if e["scenario"] == name]
+        per_scenario[name] = {"episodes": len(subset), **aggregate(subset, dt_s)}
+    never = [
+        {"scenario": e["scenario"], "seed": e["seed"], "command": c["command"], "step": c["step"], "reason": _never_reason(e, c)}
+        for e in episodes
+        for c in e["commands"]
+        if not c["complied"]["q1"]
+    ]
+    return {
+        "stack": stack,
+        "scenarios": scenarios,
+        "episodes": len(episodes),
+        "episodes_per_scenario": n_episodes,
+        "seed": seed,
+        "versions": package_versions(),
+        "metrics": aggregate(episodes, dt_s),
+        "latency_ms": {stage: _stage_stats(v) for stage, v in latency_samples.items()},
+        "per_scenario": per_scenario,
+        "never_complied_commands": never,
+        "config": config,
+    }
+
+
+def _never_reason(episode: dict, command: dict) -> str:
+    """Why a command was never complied with, as far as the record tells."""
+    end = command["step"] + command["clip_frames"]
+    if episode["crashed"] and episode["crash_step"] is not None and episode["crash_step"] <= end:
+        return "episode ended in a crash before the plan complied"
+    if episode["steps"] <= end and episode["end_reason"] == "goal":
+        return "goal reached before the plan showed the manoeuvre"
+    deferred = sum(v for k, v in episode["events"].items() if "deferred" in k)
+    if deferred:
+        return "lane change deferred (no safe gap) for the whole clip"
+    return f"plan did not show the manoeuvre within the {command['clip_frames']}-frame clip"

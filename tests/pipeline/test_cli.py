@@ -1,0 +1,84 @@
+"""The evaluate CLI: argument errors (one line, non-zero, nothing written), result contract,
+determinism and resume."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.cli import main
+
+CONTRACT_EPISODE_KEYS = {"scenario", "seed", "stack", "steps", "crashed", "crash_step", "offroad", "route_completion", "progress_m", "commands", "latency_ms"}
+CONTRACT_METRICS = {"collision_rate", "fcp_diamond", "fcp_diamond_s", "route_completion", "progress_m", "mean_speed", "comfort_rate", "min_ttc_s", "offroad_rate", "driving_score"}
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--stack", "nope", "--scenario", "highway", "--episodes", "1", "--seed", "0"], "unknown stack 'nope'"),
+        (["--stack", "idm", "--scenario", "moon", "--episodes", "1", "--seed", "0"], "unknown scenario 'moon'"),
+        (["--stack", "idm", "--scenario", "highway", "--episodes", "-2", "--seed", "0"], "--episodes must be >= 1"),
+        (["--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--set", "idm.nope=1"], "unknown config key 'idm.nope'"),
+        (["--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--set", "idm"], "malformed --set"),
+        (["--stack", "idm", "--scenario", "highway", "--episodes", "x", "--seed", "0"], "--episodes"),
+        (["--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--config", "missing.toml"], "missing.toml"),
+    ],
+)
+def test_bad_arguments_fail_cleanly(tmp_path, capsys, args, needle):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) if "x" in args else _no_raise():
+        rc = main(["evaluate", *args, "--out", str(out)])
+        assert rc != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not out.exists(), "nothing may be written on a bad argument"
+
+
+class _no_raise:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _evaluate(out, *extra):
+    return main(["evaluate", "--stack", "idm", "--scenario", "highway,merge", "--episodes", "2", "--seed", "0", "--max-steps", "25", "--no-progress", "--out", str(out), *extra])
+
+
+def test_contract_determinism_and_resume(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _evaluate(a) == 0
+    assert _evaluate(b, "--workers", "2") == 0
+    episodes = [json.loads(l) for l in (a / "episodes.jsonl").read_text().splitlines()]
+    assert len(episodes) == 4
+    for e in episodes:
+        assert CONTRACT_EPISODE_KEYS <= set(e)
+        for c in e["commands"]:
+            assert {"command", "step", "response_frames"} <= set(c) and set(c["response_frames"]) == {"q1", "q2", "q3"}
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
+    assert {"stack", "scenarios", "episodes", "seed", "versions", "metrics", "latency_ms", "per_scenario"} <= set(sa)
+    assert CONTRACT_METRICS <= set(sa["metrics"])
+    assert set(sa["metrics"]["fcp_diamond"]) == {"q1", "q2", "q3", "avg"}
+    for stage in ("perception", "tracker", "planner", "smoothing", "total"):
+        assert set(sa["latency_ms"][stage]) == {"median", "p95"}
+    assert sa["metrics"] == sb["metrics"], "same seeds must give identical metrics (also in parallel)"
+    assert (a / "report.html").exists() and list(a.glob("*.gif"))
+    # Resume: a rerun into the same folder adds nothing and keeps the same summary.
+    before = (a / "episodes.jsonl").read_text()
+    assert _evaluate(a) == 0
+    assert (a / "episodes.jsonl").read_text() == before
+    # An interrupted run (one episode missing) is completed without duplicates.
+    lines = before.splitlines()
+    (a / "episodes.jsonl").write_text("\n".join(lines[:-1]) + "\n")
+    assert _evaluate(a) == 0
+    after = [json.loads(l) for l in (a / "episodes.jsonl").read_text().splitlines()]
+    assert sorted((e["scenario"], e["seed"]) for e in after) == sorted((e["scenario"], e["seed"]) for e in episodes)
+    assert json.loads((a / "summary.json").read_text())["metrics"] == sa["metrics"]
+
+
+def test_console_script_exit_code(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "0", "--seed", "0", "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert proc.returncode != 0
+    assert proc.stderr.strip().count("\n") == 0 and "--episodes" in proc.stderr

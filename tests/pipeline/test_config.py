@@ -1,0 +1,71 @@
+"""Typed TOML configs: unknown keys, wrong types, out-of-range values and malformed --set."""
+
+from dataclasses import dataclass, field
+
+import pytest
+
+from pipeline.config import ConfigError, apply_overrides, from_dict, load, parse_override
+from pipeline.stacks import StackConfig
+
+
+@dataclass(frozen=True)
+class Inner:
+    gain: float = 1.0
+    name: str = "a"
+
+    def __post_init__(self):
+        if self.gain < 0:
+            raise ValueError("gain must be >= 0")
+
+
+@dataclass(frozen=True)
+class Outer:
+    inner: Inner = field(default_factory=Inner)
+    steps: int = 3
+    flags: tuple[str, ...] = ()
+    weights: dict[str, float] = field(default_factory=dict)
+
+
+def test_defaults_and_nested_values():
+    cfg = from_dict(Outer, {"inner": {"gain": 2}, "steps": 5, "flags": ["x"], "weights": {"a": 1}})
+    assert cfg.inner.gain == 2.0 and cfg.steps == 5 and cfg.flags == ("x",) and cfg.weights == {"a": 1.0}
+
+
+@pytest.mark.parametrize(
+    "data, key",
+    [
+        ({"inner": {"gian": 1.0}}, "inner.gian"),
+        ({"stepz": 1}, "stepz"),
+        ({"steps": 1.5}, "steps"),
+        ({"steps": True}, "steps"),
+        ({"inner": {"gain": "fast"}}, "inner.gain"),
+        ({"inner": {"gain": -1.0}}, "inner"),
+        ({"flags": "x"}, "flags"),
+        ({"inner": 3}, "inner"),
+    ],
+)
+def test_errors_name_the_key(data, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        from_dict(Outer, data)
+
+
+def test_overrides():
+    data = apply_overrides({"inner": {"gain": 1.0}}, ["inner.gain=3.5", "inner.name=word", "steps=7"])
+    cfg = from_dict(Outer, data)
+    assert cfg.inner.gain == 3.5 and cfg.inner.name == "word" and cfg.steps == 7
+    for bad in ["nokey", "=3", "a..b=1", "a.b="]:
+        with pytest.raises(ConfigError, match="malformed --set"):
+            parse_override(bad)
+
+
+def test_shipped_stack_config_loads(tmp_path):
+    cfg = load(StackConfig, "configs/stack/default.toml")
+    assert cfg.idm.cruise_speed_mps > 0
+    with pytest.raises(ConfigError, match="idm.speedy"):
+        load(StackConfig, "configs/stack/default.toml", ["idm.speedy=1"])
+    with pytest.raises(ConfigError, match="config file not found"):
+        load(StackConfig, tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[idm\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load(StackConfig, bad)
