@@ -44,6 +44,17 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", type=Path, default=Path("results/demo"))
     demo.add_argument("--no-progress", action="store_true")
 
+    col = sub.add_parser("collect", help="record expert driving with the camera rig into a dataset")
+    col.add_argument("--scenario", required=True, type=_scenario_list)
+    col.add_argument("--episodes", required=True, type=int)
+    col.add_argument("--seed", required=True, type=int)
+    col.add_argument("--workers", type=int, default=1)
+    col.add_argument("--config", type=Path, default=None)
+    col.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    col.add_argument("--max-steps", type=int, default=None)
+    col.add_argument("--out", required=True, type=Path)
+    col.add_argument("--no-progress", action="store_true")
+
     sub.add_parser("scenarios", help="list the scenario suite")
     return parser
 
@@ -88,6 +99,16 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _collect(args) -> int:
+    from pipeline.collect import CollectRequest, run_collect
+
+    req = CollectRequest(args.scenario, args.episodes, args.seed, args.out, args.workers, args.config, tuple(args.set), args.max_steps)
+    manifest = run_collect(req, progress=not args.no_progress)
+    frames = sum(e["frames"] for e in manifest["episodes"])
+    print(f"dataset: {args.out} ({len(manifest['episodes'])} episodes, {frames} frames)")
+    return 0
+
+
 def _scenarios(args) -> int:
     from sims.scenarios import SCENARIOS
 
@@ -99,7 +120,7 @@ def _scenarios(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": _evaluate, "demo": _demo, "scenarios": _scenarios}
+    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)
     except (ValueError, FileNotFoundError, KeyError) as exc:

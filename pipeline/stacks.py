@@ -16,6 +16,7 @@ from planner.control import ControllerConfig, TrajectoryController
 from planner.idm import IdmConfig, IdmPlanner
 from planner.types import Planner, PlanStatus, Trajectory
 from pipeline.convert import ground_truth_obstacles, planning_input
+from sims.camera import CameraRigConfig
 from sims.runner import EpisodeInfo
 from sims.types import AgentOutput, Control, Observation, PlannedPath
 
@@ -46,6 +47,7 @@ class StackConfig:
     run: RunConfig = field(default_factory=RunConfig)
     idm: IdmConfig = field(default_factory=IdmConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    camera: CameraRigConfig = field(default_factory=CameraRigConfig)
 
 
 def planned_path(traj: Trajectory) -> PlannedPath:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
@@ -165,9 +165,9 @@ def _run(episode: ScenarioEpisode, agent: Agent, sensor_fn, hooks, max_steps, st
         world = WorldState(step, time_s, ego, others, statics, command)
         sensors = None
         sensor_ms = 0.0
-        if agent.needs_sensors:
-            if sensor_fn is None:
-                raise ValueError(f"agent '{agent.name}' needs camera frames but the runner has no sensor function")
+        if agent.needs_sensors and sensor_fn is None:
+            raise ValueError(f"agent '{agent.name}' needs camera frames but the runner has no sensor function")
+        if sensor_fn is not None:  # rendered for the agent, or for a recording hook
             t0 = time.perf_counter()
             sensors = sensor_fn(world, episode.road)
             sensor_ms = 1e3 * (time.perf_counter() - t0)
@@ -181,7 +181,7 @@ def _run(episode: ScenarioEpisode, agent: Agent, sensor_fn, hooks, max_steps, st
             road=episode.road,
             others=others if agent.privileged else None,
             static_objects=statics if agent.privileged else None,
-            sensors=sensors,
+            sensors=sensors if agent.needs_sensors else None,
         )
         t0 = time.perf_counter()
         try:
@@ -193,8 +193,11 @@ def _run(episode: ScenarioEpisode, agent: Agent, sensor_fn, hooks, max_steps, st
         if not (np.isfinite(control.acceleration) and np.isfinite(control.steering)):
             out = _safe_output(obs, out, "non_finite_control")
             control = out.control
-        for hook in hooks:
-            hook(world, obs, out)
+        if hooks:
+            # Recording hooks see the camera frame even when the agent does not use it.
+            hook_obs = replace(obs, sensors=sensors) if obs.sensors is None and sensors is not None else obs
+            for hook in hooks:
+                hook(world, hook_obs, out)
         # Safety clamp: the simulator would reverse the car under full braking (MIN_SPEED -40).
         accel = float(np.clip(control.acceleration, -ACCEL_LIMIT_MPS2, ACCEL_LIMIT_MPS2))
         accel = max(accel, -ego.speed / dt)

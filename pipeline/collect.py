@@ -1,0 +1,79 @@
+"""`egoflow collect`: record expert driving with the six-camera rig into a log-replay dataset."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from pipeline.config import to_dict
+from pipeline.evaluate import load_stack_config
+from pipeline.results import package_versions
+from pipeline.stacks import StackConfig, build_stack
+from sims.camera import CameraRig
+from sims.recorder import DatasetWriter, EpisodeBuffer, camera_sensor_fn, episode_arrays, episode_name
+from sims.runner import run_episode
+from sims.scenarios import get_scenario
+
+
+def expert_stack_name() -> str:
+    """The privileged expert: mpc-gt once it exists, idm until then."""
+    from pipeline.stacks import STACK_NAMES
+
+    return "mpc-gt" if "mpc-gt" in STACK_NAMES else "idm"
+
+
+@dataclass(frozen=True)
+class CollectRequest:
+    scenarios: tuple[str, ...]
+    episodes: int
+    seed: int
+    out: Path
+    workers: int = 1
+    config_path: Path | None = None
+    overrides: tuple[str, ...] = ()
+    max_steps: int | None = None
+
+
+def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None):
+    expert = expert_stack_name()
+    agent = build_stack(expert, config)
+    rig = CameraRig(config.camera)
+    buffer = EpisodeBuffer()
+    record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=camera_sensor_fn(rig), hooks=(buffer,), max_steps=max_steps)
+    extra = {"expert": expert, "end_reason": record.end_reason, "crashed": record.crashed}
+    return scenario, seed, episode_arrays(buffer), extra
+
+
+def run_collect(req: CollectRequest, progress: bool = True) -> dict:
+    for name in req.scenarios:
+        get_scenario(name)
+    if req.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1; got {req.episodes}")
+    if req.seed < 0:
+        raise ValueError(f"--seed must be >= 0; got {req.seed}")
+    if req.workers < 1:
+        raise ValueError(f"--workers must be >= 1; got {req.workers}")
+    config = load_stack_config(req.config_path, req.overrides)
+    meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert_stack_name(), "config": to_dict(config)}
+    writer = DatasetWriter(req.out, config.camera, meta)
+    done = writer.done()
+    jobs = [(s, req.seed + e) for s in req.scenarios for e in range(req.episodes) if episode_name(s, req.seed + e) not in done]
+    bar = tqdm(total=len(jobs), desc="collect", unit="episode", disable=not progress)
+    if req.workers == 1 or len(jobs) <= 1:
+        for scenario, seed in jobs:
+            _, _, arrays, extra = _record(scenario, seed, config, req.max_steps)
+            writer.write(scenario, seed, arrays, extra)
+            bar.update(1)
+    else:
+        with cf.ProcessPoolExecutor(max_workers=req.workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_record, s, seed, config, req.max_steps) for s, seed in jobs]
+            for fut in cf.as_completed(futures):
+                scenario, seed, arrays, extra = fut.result()
+                writer.write(scenario, seed, arrays, extra)
+                bar.update(1)
+    bar.close()
+    return writer.manifest

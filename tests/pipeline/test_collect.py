@@ -1,0 +1,58 @@
+"""`egoflow collect`: dataset contents, determinism, bad chunks named, resume without duplicates."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.collect import CollectRequest, run_collect
+from sims.recorder import FRAME_ARRAYS, MAX_BOXES, DatasetError, load_chunk, read_manifest
+
+
+def _collect(out, episodes=1, scenarios=("highway",)):
+    return run_collect(CollectRequest(scenarios, episodes, 0, out, max_steps=12), progress=False)
+
+
+def test_collect_contents_and_determinism(tmp_path):
+    a = _collect(tmp_path / "a")
+    b = _collect(tmp_path / "b")
+    assert [e["name"] for e in a["episodes"]] == ["highway_seed00000"]
+    chunk_a = load_chunk(tmp_path / "a", a["episodes"][0]["chunks"][0])
+    chunk_b = load_chunk(tmp_path / "b", b["episodes"][0]["chunks"][0])
+    for key in FRAME_ARRAYS:
+        assert np.array_equal(chunk_a[key], chunk_b[key]), key
+    n = a["episodes"][0]["frames"]
+    assert chunk_a["images"].shape == (n, 6, 64, 128, 3) and chunk_a["images"].dtype == np.uint8
+    assert chunk_a["boxes"].shape == (n, MAX_BOXES, 10)
+    assert chunk_a["box_mask"].any()
+    # The ego future starts just ahead of the ego (x forward).
+    assert np.all(chunk_a["ego_future"][:-1, 0, 0] > 0)
+    # Agent futures are masked where the episode ended.
+    assert not chunk_a["agent_future_mask"][-1].any()
+
+
+def test_missing_and_corrupt_chunks_are_named(tmp_path):
+    m = _collect(tmp_path / "d")
+    rel = m["episodes"][0]["chunks"][0]
+    path = tmp_path / "d" / rel
+    path.write_bytes(b"not a zip")
+    with pytest.raises(DatasetError, match="corrupt dataset chunk: .*chunk_0000.npz"):
+        load_chunk(tmp_path / "d", rel)
+    path.unlink()
+    with pytest.raises(DatasetError, match="missing dataset chunk"):
+        load_chunk(tmp_path / "d", rel)
+    with pytest.raises(DatasetError, match="manifest not found"):
+        read_manifest(tmp_path / "nowhere")
+
+
+def test_interrupted_collect_resumes(tmp_path):
+    out = tmp_path / "r"
+    _collect(out, episodes=1)
+    (out / ".tmp_highway_seed00001").mkdir()  # leftovers of an episode interrupted mid-write
+    m = _collect(out, episodes=2)
+    names = [e["name"] for e in m["episodes"]]
+    assert names == ["highway_seed00000", "highway_seed00001"]
+    assert not list(out.glob(".tmp_*"))
+    m2 = _collect(out, episodes=2)
+    assert [e["name"] for e in m2["episodes"]] == names
+    assert json.loads((out / "manifest.json").read_text())["episodes"] == m2["episodes"]
