@@ -55,6 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--out", required=True, type=Path)
     col.add_argument("--no-progress", action="store_true")
 
+    bench = sub.add_parser("bench", help="performance suite: bench.json and bench.md")
+    bench.add_argument("--out", type=Path, default=Path("results/bench"))
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+
     sub.add_parser("scenarios", help="list the scenario suite")
     return parser
 
@@ -109,6 +113,15 @@ def _collect(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from pipeline.bench import markdown, run_bench
+
+    result = run_bench(args.out, quick=args.quick)
+    print(markdown(result))
+    print(f"bench: {args.out / 'bench.json'}")
+    return 0
+
+
 def _scenarios(args) -> int:
     from sims.scenarios import SCENARIOS
 
@@ -120,7 +133,7 @@ def _scenarios(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "scenarios": _scenarios}
+    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)
     except (ValueError, FileNotFoundError, KeyError) as exc:

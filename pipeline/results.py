@@ -111,7 +111,7 @@ def episode_trace(record: EpisodeRecord) -> dict[str, np.ndarray]:
         "commands": np.array([f.command.kind.value for f in frames]),
         "crashed": np.array([f.crashed for f in frames], dtype=bool),
     }
-    for stage in LATENCY_STAGES + ("sensor",):
+    for stage in LATENCY_STAGES + ("sensor", "sim"):
         trace[f"latency_{stage}"] = np.array([f.latency_ms.get(stage, np.nan) for f in frames], dtype=float)
     return trace
 

@@ -202,7 +202,9 @@ def _run(episode: ScenarioEpisode, agent: Agent, sensor_fn, hooks, max_steps, st
         accel = float(np.clip(control.acceleration, -ACCEL_LIMIT_MPS2, ACCEL_LIMIT_MPS2))
         accel = max(accel, -ego.speed / dt)
         steer = float(np.clip(control.steering, -STEER_LIMIT_RAD, STEER_LIMIT_RAD))
+        t_sim = time.perf_counter()
         env.step(np.array([accel / ACCEL_LIMIT_MPS2, steer / STEER_LIMIT_RAD], dtype=np.float32))
+        sim_ms = 1e3 * (time.perf_counter() - t_sim)
         if ego_vehicle.speed < 0.0:  # Euler overshoot guard
             ego_vehicle.speed = 0.0
         after = vehicle_state_from(ego_vehicle, 0)
@@ -211,6 +213,7 @@ def _run(episode: ScenarioEpisode, agent: Agent, sensor_fn, hooks, max_steps, st
         progress, completion = episode.route_progress(after)
         latency = dict(out.latency_ms)
         latency["total"] = total_ms
+        latency["sim"] = sim_ms  # the simulator's own cost, not the stack's
         if sensor_ms:
             latency["sensor"] = sensor_ms
         frames.append(

@@ -1,0 +1,63 @@
+"""`egoflow bench`: the performance suite. Each case is measured side by side in one run and
+reported as medians and p95 in ms; a case whose component does not exist yet is absent."""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.results import package_versions, write_json
+
+
+def _stats(values_ms: list[float]) -> tuple[float, float]:
+    arr = np.asarray(values_ms, dtype=float)
+    return float(np.median(arr)), float(np.percentile(arr, 95))
+
+
+def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, steps: int = 150) -> dict:
+    """Per-frame stack latency and simulator step time from one real closed-loop episode."""
+    from pipeline.evaluate import load_stack_config
+    from pipeline.stacks import build_stack
+    from sims.runner import run_episode
+    from sims.scenarios import get_scenario
+
+    agent = build_stack(stack, load_stack_config(None, ()))
+    record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=getattr(agent, "sensor_fn", None), max_steps=steps)
+    total = [f.latency_ms["total"] for f in record.frames]
+    sim = [f.latency_ms["sim"] for f in record.frames]
+    step_med, step_p95 = _stats(total)
+    sim_med, sim_p95 = _stats(sim)
+    return {
+        "stack": {"name": stack, "scenario": scenario, "frames": len(total), "step_median_ms": step_med, "step_p95_ms": step_p95},
+        "sim": {"scenario": scenario, "step_median_ms": sim_med, "step_p95_ms": sim_p95},
+    }
+
+
+def run_bench(out: Path, quick: bool = False) -> dict:
+    from pipeline.stacks import STACK_NAMES
+
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict = {"machine": {"platform": platform.platform(), "processor": platform.processor()}, "versions": package_versions()}
+    from benchmarks.camera_bench import run_camera_bench
+
+    cam = run_camera_bench(n_frames=50 if quick else 200)
+    result["camera"] = {"render_median_ms": cam["render_median_ms"], "render_p95_ms": cam["render_p95_ms"]}
+    best = next(s for s in ("full", "mpc-gt", "idm") if s in STACK_NAMES)
+    result.update(bench_closed_loop(best, steps=40 if quick else 150))
+    write_json(out / "bench.json", result)
+    (out / "bench.md").write_text(markdown(result))
+    return result
+
+
+def markdown(result: dict) -> str:
+    lines = ["| case | metric | value |", "|---|---|---|"]
+    for case, values in result.items():
+        if case in ("machine", "versions") or not isinstance(values, dict):
+            continue
+        for k, v in values.items():
+            cell = f"{v:.3f}" if isinstance(v, float) else json.dumps(v) if isinstance(v, (dict, list)) else str(v)
+            lines.append(f"| {case} | {k} | {cell} |")
+    return "\n".join(lines) + "\n"
