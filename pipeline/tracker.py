@@ -1,0 +1,270 @@
+"""Multi-object tracking: filterpy Kalman filters (constant velocity) with Hungarian association.
+
+The tracker is a pure step function over an explicit `TrackerState`:
+`state, report = tracker.step(state, detections, dt_s)`. Detections are in the world frame (the
+pipeline converts them from the ego frame with the ego's own odometry). Faults are handled, not
+raised: non-finite detections are dropped, duplicates suppressed, empty frames coast the tracks;
+the report says what happened.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
+from scipy.optimize import linear_sum_assignment
+
+FORECAST_STEPS = 30
+
+
+def wrap_angle(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected object in the world frame: centre x, y [m], yaw [rad], length, width [m],
+    velocity vx, vy [m/s], score in [0, 1]; forecasts (K, T, 2) world positions at +0.1..+T*0.1 s
+    with mode probabilities (K,), or None."""
+
+    x: float
+    y: float
+    yaw: float
+    length: float
+    width: float
+    vx: float
+    vy: float
+    score: float
+    forecasts: np.ndarray | None = None
+    forecast_probs: np.ndarray | None = None
+
+    def is_finite(self) -> bool:
+        vals = [self.x, self.y, self.yaw, self.length, self.width, self.vx, self.vy, self.score]
+        if not np.all(np.isfinite(vals)):
+            return False
+        if self.forecasts is not None and not np.all(np.isfinite(self.forecasts)):
+            return False
+        return True
+
+
+@dataclass(frozen=True)
+class Track:
+    """A tracked object. state (4,) = [x, y, vx, vy] world [m, m/s]; covariance (4, 4); yaw [rad];
+    length, width [m]; hits: frames matched; misses: consecutive frames unmatched; forecasts from
+    the last matched detection (None: the planner gets a constant-velocity forecast)."""
+
+    track_id: int
+    state: np.ndarray
+    covariance: np.ndarray
+    yaw: float
+    length: float
+    width: float
+    score: float
+    hits: int
+    misses: int
+    age: int
+    confirmed: bool
+    forecasts: np.ndarray | None = None
+    forecast_probs: np.ndarray | None = None
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.state[:2]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.state[2:]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """gate_m: largest centre distance for a match [m] (or, with use_mahalanobis, the chi-square
+    gate on the 2-D position innovation); min_hits: matches before a track is reported;
+    max_age: frames a track coasts unmatched before it dies; score_threshold: detections below
+    are ignored; duplicate_radius_m: detections closer than this to a higher-scored one are
+    duplicates; noises are standard deviations."""
+
+    gate_m: float = 3.0
+    use_mahalanobis: bool = False
+    mahalanobis_gate: float = 9.21  # chi2(2 dof) at 99%
+    min_hits: int = 2
+    max_age: int = 3
+    score_threshold: float = 0.35
+    duplicate_radius_m: float = 1.0
+    accel_noise_mps2: float = 2.0
+    position_noise_m: float = 0.5
+    velocity_noise_mps: float = 1.5
+    size_smoothing: float = 0.3
+    yaw_smoothing: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"tracker.{name} must be > 0")
+        if self.min_hits < 1 or self.max_age < 0:
+            raise ValueError("tracker.min_hits must be >= 1 and tracker.max_age >= 0")
+        if not 0 <= self.score_threshold <= 1:
+            raise ValueError("tracker.score_threshold must be in [0, 1]")
+        for name in ("size_smoothing", "yaw_smoothing"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"tracker.{name} must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    tracks: tuple[Track, ...] = ()
+    next_id: int = 1
+    frame: int = 0
+
+
+@dataclass(frozen=True)
+class TrackerReport:
+    """What one step did: matches (track_id, detection index), births, deaths, and fault events."""
+
+    matches: tuple[tuple[int, int], ...] = ()
+    born: tuple[int, ...] = ()
+    died: tuple[int, ...] = ()
+    events: tuple[str, ...] = field(default_factory=tuple)
+
+
+class Tracker:
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+
+    # ---- Kalman model -------------------------------------------------------------------------
+    def _F(self, dt: float) -> np.ndarray:
+        return np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+
+    def _Q(self, dt: float) -> np.ndarray:
+        # Piecewise white-acceleration noise for x and y.
+        q = self.config.accel_noise_mps2**2
+        a = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]) * q
+        Q = np.zeros((4, 4))
+        Q[np.ix_([0, 2], [0, 2])] = a
+        Q[np.ix_([1, 3], [1, 3])] = a
+        return Q
+
+    def _R(self) -> np.ndarray:
+        c = self.config
+        return np.diag([c.position_noise_m**2, c.position_noise_m**2, c.velocity_noise_mps**2, c.velocity_noise_mps**2])
+
+    # ---- step ---------------------------------------------------------------------------------
+    def clean(self, detections: list[Detection]) -> tuple[list[Detection], list[str]]:
+        """Drop non-finite and low-score detections and suppress duplicates (keep the best-scored)."""
+        events = []
+        finite = [d for d in detections if d.is_finite()]
+        if len(finite) < len(detections):
+            events.append(f"dropped_non_finite_detections:{len(detections) - len(finite)}")
+        kept: list[Detection] = []
+        for d in sorted((d for d in finite if d.score >= self.config.score_threshold), key=lambda d: -d.score):
+            if any(np.hypot(d.x - k.x, d.y - k.y) < self.config.duplicate_radius_m for k in kept):
+                events.append("suppressed_duplicate_detection")
+                continue
+            kept.append(d)
+        return kept, events
+
+    def step(self, state: TrackerState, detections: list[Detection], dt_s: float) -> tuple[TrackerState, TrackerReport]:
+        cfg = self.config
+        dets, events = self.clean(list(detections))
+        if not detections:
+            events.append("no_detections")
+        F, Q, R = self._F(dt_s), self._Q(dt_s), self._R()
+        H = np.eye(4)
+        predicted = []
+        for tr in state.tracks:
+            x, P = kf_predict(tr.state, tr.covariance, F, Q)
+            predicted.append(replace(tr, state=x, covariance=P, age=tr.age + 1))
+        # Association: Hungarian on centre distance (or Mahalanobis), gated.
+        matches: list[tuple[int, int]] = []
+        if predicted and dets:
+            cost = np.full((len(predicted), len(dets)), 1e6)
+            for i, tr in enumerate(predicted):
+                for j, d in enumerate(dets):
+                    delta = np.array([d.x, d.y]) - tr.state[:2]
+                    if cfg.use_mahalanobis:
+                        S = tr.covariance[:2, :2] + R[:2, :2]
+                        m2 = float(delta @ np.linalg.solve(S, delta))
+                        if m2 <= cfg.mahalanobis_gate:
+                            cost[i, j] = m2
+                    else:
+                        dist = float(np.hypot(*delta))
+                        if dist <= cfg.gate_m:
+                            cost[i, j] = dist
+            rows, cols = linear_sum_assignment(cost)
+            matches = [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < 1e6]
+        matched_tracks = {i for i, _ in matches}
+        matched_dets = {j for _, j in matches}
+        new_tracks: list[Track] = []
+        report_matches = []
+        for i, j in matches:
+            tr, d = predicted[i], dets[j]
+            z = np.array([d.x, d.y, d.vx, d.vy])
+            x, P = kf_update(tr.state, tr.covariance, z, R, H)
+            yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
+            a = cfg.size_smoothing
+            hits = tr.hits + 1
+            new_tracks.append(
+                replace(
+                    tr,
+                    state=x,
+                    covariance=P,
+                    yaw=yaw,
+                    length=(1 - a) * tr.length + a * d.length,
+                    width=(1 - a) * tr.width + a * d.width,
+                    score=d.score,
+                    hits=hits,
+                    misses=0,
+                    confirmed=tr.confirmed or hits >= cfg.min_hits,
+                    forecasts=d.forecasts,
+                    forecast_probs=d.forecast_probs,
+                )
+            )
+            report_matches.append((tr.track_id, j))
+        died = []
+        for i, tr in enumerate(predicted):
+            if i in matched_tracks:
+                continue
+            if tr.misses + 1 > cfg.max_age:
+                died.append(tr.track_id)
+                continue
+            # Coasting: the detection's forecast is stale, so the planner falls back to constant velocity.
+            new_tracks.append(replace(tr, misses=tr.misses + 1, forecasts=None, forecast_probs=None))
+        born = []
+        next_id = state.next_id
+        P0 = np.diag([cfg.position_noise_m**2, cfg.position_noise_m**2, 4.0 * cfg.velocity_noise_mps**2, 4.0 * cfg.velocity_noise_mps**2])
+        for j, d in enumerate(dets):
+            if j in matched_dets:
+                continue
+            new_tracks.append(
+                Track(
+                    track_id=next_id,
+                    state=np.array([d.x, d.y, d.vx, d.vy], dtype=float),
+                    covariance=P0.copy(),
+                    yaw=float(wrap_angle(d.yaw)),
+                    length=d.length,
+                    width=d.width,
+                    score=d.score,
+                    hits=1,
+                    misses=0,
+                    age=0,
+                    confirmed=cfg.min_hits <= 1,
+                    forecasts=d.forecasts,
+                    forecast_probs=d.forecast_probs,
+                )
+            )
+            born.append(next_id)
+            next_id += 1
+        new_state = TrackerState(tuple(sorted(new_tracks, key=lambda t: t.track_id)), next_id, state.frame + 1)
+        return new_state, TrackerReport(tuple(report_matches), tuple(born), tuple(died), tuple(events))
+
+    @staticmethod
+    def reported(state: TrackerState) -> tuple[Track, ...]:
+        """Confirmed tracks (what the planner sees)."""
+        return tuple(t for t in state.tracks if t.confirmed)
+
+
+def constant_velocity_forecast(track: Track, steps: int = FORECAST_STEPS, dt_s: float = 0.1) -> np.ndarray:
+    t = dt_s * np.arange(1, steps + 1)
+    return track.position[None, :] + t[:, None] * track.velocity[None, :]

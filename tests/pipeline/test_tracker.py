@@ -1,0 +1,74 @@
+"""Tracker: stable ids, birth/death, heading wrap-around and faults."""
+
+import numpy as np
+import pytest
+
+from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
+
+
+def _det(x, y, vx=10.0, vy=0.0, yaw=0.0, score=0.9, forecasts=None):
+    return Detection(x, y, yaw, 5.0, 2.0, vx, vy, score, forecasts, None if forecasts is None else np.ones(len(forecasts)) / len(forecasts))
+
+
+def _run(frames, config=None):
+    tracker = Tracker(config or TrackerConfig())
+    state = TrackerState()
+    reports = []
+    for dets in frames:
+        state, rep = tracker.step(state, dets, 0.1)
+        reports.append(rep)
+    return tracker, state, reports
+
+
+def test_two_objects_keep_their_ids_and_confirm_after_min_hits():
+    frames = [[_det(1.0 * k, 0.0), _det(1.0 * k + 20, 4.0)] for k in range(6)]
+    tracker, state, reports = _run(frames)
+    assert len(Tracker.reported(state)) == 2
+    ids_first = {tid for tid, _ in reports[1].matches}
+    ids_last = {tid for tid, _ in reports[-1].matches}
+    assert ids_first == ids_last == {1, 2}
+    after_one = _run(frames[:1])[1]
+    assert Tracker.reported(after_one) == ()  # min_hits = 2
+
+
+def test_track_dies_after_max_age_and_coasts_before():
+    frames = [[_det(1.0 * k, 0.0)] for k in range(3)] + [[] for _ in range(3)]
+    _, state, reports = _run(frames, TrackerConfig(max_age=3))
+    assert len(state.tracks) == 1 and state.tracks[0].misses == 3
+    assert state.tracks[0].forecasts is None  # coasting tracks get constant-velocity forecasts
+    np.testing.assert_allclose(state.tracks[0].position[0], 5.0, atol=0.3)  # last seen at 2 m, coasted 0.3 s at 10 m/s
+    _, state, reports = _run(frames + [[]], TrackerConfig(max_age=3))
+    assert state.tracks == () and reports[-1].died == (1,)
+    assert "no_detections" in reports[-1].events
+
+
+def test_heading_wraps_around_pi():
+    frames = [[_det(0.0, 0.0, vx=-10.0, yaw=np.pi - 0.05 if k % 2 else -np.pi + 0.05)] for k in range(6)]
+    _, state, _ = _run(frames)
+    assert abs(abs(state.tracks[0].yaw) - np.pi) < 0.1
+
+
+def test_faults_nan_and_duplicates_do_not_break_the_tracker():
+    nan = _det(float("nan"), 0.0)
+    frames = [[_det(0.0, 0.0), _det(0.3, 0.1, score=0.5), nan] for _ in range(3)]
+    _, state, reports = _run(frames)
+    assert len(state.tracks) == 1
+    assert any("dropped_non_finite" in e for e in reports[0].events)
+    assert "suppressed_duplicate_detection" in reports[0].events
+    bad_forecast = _det(0.0, 0.0, forecasts=np.full((6, 30, 2), np.nan))
+    _, state, reports = _run([[bad_forecast]])
+    assert state.tracks == ()
+
+
+def test_mahalanobis_gating_and_forecasts_attached():
+    fc = np.zeros((6, 30, 2))
+    frames = [[_det(1.0 * k, 0.0, forecasts=fc)] for k in range(3)]
+    _, state, _ = _run(frames, TrackerConfig(use_mahalanobis=True))
+    assert len(state.tracks) == 1 and state.tracks[0].forecasts is not None
+    cv = constant_velocity_forecast(state.tracks[0])
+    assert cv.shape == (30, 2) and cv[-1, 0] > cv[0, 0]
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="tracker.gate_m"):
+        TrackerConfig(gate_m=0)
