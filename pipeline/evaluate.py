@@ -13,7 +13,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pipeline.config import ConfigError, load, to_dict
+from pipeline.config import ConfigError, apply_overrides, from_dict, read_toml, to_dict
 from pipeline.results import EpisodeLog, episode_key, episode_summary, episode_trace, summarize, write_json
 from pipeline.stacks import StackConfig, build_stack, validate_stack_name
 from sims.runner import run_episode
@@ -36,10 +36,40 @@ class EvaluateRequest:
     max_steps: int | None = None
 
 
+PLANNER_COSTS_DIR = DEFAULT_STACK_CONFIG.parent.parent / "planner"
+
+
 def load_stack_config(path: Path | None, overrides: tuple[str, ...]) -> StackConfig:
+    """The stack file (default configs/stack/default.toml), --set overrides, and the cost set it
+    names (configs/planner/<planner_costs>.toml) under the file's own [mpc] refinements."""
     if path is None and DEFAULT_STACK_CONFIG.is_file():
         path = DEFAULT_STACK_CONFIG
-    return load(StackConfig, path, list(overrides))
+    data = read_toml(path) if path is not None else {}
+    data = apply_overrides(data, list(overrides))
+    costs = data.get("planner_costs", "comfortable")
+    if not isinstance(costs, str):
+        raise ConfigError(f"planner_costs: expected the name of a file in {PLANNER_COSTS_DIR}")
+    costs_file = PLANNER_COSTS_DIR / f"{costs}.toml"
+    if not costs_file.is_file():
+        known = ", ".join(sorted(p.stem for p in PLANNER_COSTS_DIR.glob("*.toml")))
+        raise ConfigError(f"planner_costs: no cost set '{costs}' (known: {known})")
+    mpc = read_toml(costs_file)
+    if "mpc" in data:
+        if not isinstance(data["mpc"], dict):
+            raise ConfigError("mpc: expected a table")
+        mpc = _merge(mpc, data["mpc"])
+    data["mpc"] = mpc
+    try:
+        return from_dict(StackConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}" if path is not None and str(path) not in str(exc) else str(exc)) from None
+
+
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def validate(req: EvaluateRequest) -> StackConfig:

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
-
 import numpy as np
 
 from planner.control import ControllerConfig, TrajectoryController
 from planner.idm import IdmConfig, IdmPlanner
+from planner.config import MpcConfig, SmootherConfig
+from planner.smoothing import SmoothingStatus, TrajectorySmoother
 from planner.types import Planner, PlanStatus, Trajectory
 from pipeline.convert import ground_truth_obstacles, planning_input
 from sims.camera import CameraRigConfig
@@ -42,12 +42,20 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class StackConfig:
-    """The whole stack's configuration (configs/stack/default.toml)."""
+    """The whole stack's configuration (configs/stack/default.toml).
 
+    planner_costs names a cost set in configs/planner/ (comfortable, assertive, ...); its
+    contents become the `mpc` table, which the stack file's own [mpc] table and --set
+    mpc.<key>=... refine."""
+
+    planner_costs: str = "comfortable"
+    smoothing: bool = True
     run: RunConfig = field(default_factory=RunConfig)
     idm: IdmConfig = field(default_factory=IdmConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     camera: CameraRigConfig = field(default_factory=CameraRigConfig)
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
 
 
 def planned_path(traj: Trajectory) -> PlannedPath:
@@ -63,7 +71,7 @@ class PlannerAgent:
         planner: Planner,
         config: StackConfig,
         privileged: bool,
-        smoother: Callable[[Trajectory, float], Trajectory] | None = None,
+        smoother: TrajectorySmoother | None = None,
     ) -> None:
         self.name = name
         self.planner = planner
@@ -91,13 +99,12 @@ class PlannerAgent:
         result = self.planner.plan(pin)
         t2 = time.perf_counter()
         latency["planner"] = 1e3 * (t2 - t1)
-        traj = result.trajectory
+        traj, smooth_events = smooth_plan(self.smoother, result, self._last_control[0])
         if self.smoother is not None:
-            traj = self.smoother(traj, obs.ego.speed)
             latency["smoothing"] = 1e3 * (time.perf_counter() - t2)
         accel, steer = self.controller.control(pin.ego, traj)
         self._last_control = (accel, steer)
-        events = () if pin.command_feasible else ("command_infeasible",)
+        events = smooth_events + (() if pin.command_feasible else ("command_infeasible",))
         if result.status != PlanStatus.OK:
             events = events + (f"planner:{result.status.value}:{result.stats.reason}",)
         elif result.stats.reason:
@@ -105,7 +112,18 @@ class PlannerAgent:
         return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events)
 
 
-STACK_NAMES = ("idm",)
+def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: float) -> tuple[Trajectory, tuple[str, ...]]:
+    """Jerk-limit the plan. Braking fallbacks and rejected inputs pass through unsmoothed: the
+    smoother would soften an emergency stop to the comfort limits."""
+    if smoother is None or result.status in (PlanStatus.FALLBACK_BRAKE, PlanStatus.INVALID_INPUT):
+        return result.trajectory, ()
+    sm = smoother.smooth(result.trajectory, current_accel)
+    if sm.status in (SmoothingStatus.OK, SmoothingStatus.LIMITED):
+        return sm.trajectory, ()
+    return result.trajectory, (f"smoothing:{sm.status.value}",)
+
+
+STACK_NAMES = ("idm", "mpc-gt")
 
 
 class UnknownStackError(ValueError):
@@ -121,4 +139,9 @@ def build_stack(name: str, config: StackConfig):
     """The Agent for a stack name."""
     if name == "idm":
         return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True)
+    if name == "mpc-gt":
+        from planner.mpc import MpcPlanner
+
+        smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
+        return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother)
     raise UnknownStackError(f"unknown stack '{name}' (known: {', '.join(STACK_NAMES)})")

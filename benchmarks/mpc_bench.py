@@ -1,0 +1,124 @@
+"""MPC benchmark: SQP+OSQP against IPOPT on the same NLPs, side by side in one run.
+
+`run_mpc_bench(problems, config)` replays a recorded sequence of PlanningInputs (in order, so
+each solver warm-starts from its own previous solution, as in closed loop) through two
+planners built from the same config, one per solver, alternating problem by problem so
+machine load affects both alike. Both evaluate the objective and the constraint violation
+with the same CasADi functions on the same parameters (planner.mpc.build_problem depends on
+the input only), so the objectives are comparable.
+
+Run directly for synthetic problems: `python -m benchmarks.mpc_bench [--steps N] [--seed S]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import numpy as np
+
+from planner.config import MpcConfig
+from planner.mpc import MpcPlanner
+from planner.synthetic import record_sequence
+from planner.types import PlanningInput, PlanStatus
+
+
+def synthetic_problems(n_steps: int = 150, seed: int = 0, n_vehicles: int = 8, config: MpcConfig | None = None) -> list[PlanningInput]:
+    """A recorded closed-loop sequence on a straight 3-lane road with constant-velocity traffic
+    and lane-change commands (planner.synthetic.record_sequence), driven by SQP+OSQP."""
+    cfg = config if config is not None else MpcConfig()
+    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, name="sqp_osqp"))
+    return record_sequence(n_steps, seed=seed, n_vehicles=n_vehicles, planner=MpcPlanner(cfg))
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None) -> dict:
+    """Solves every problem with SQP+OSQP and with IPOPT. Returns (times in ms, solver part of
+    `plan`, i.e. without building the parameters, which both share):
+
+    sqp_osqp_median_ms, sqp_osqp_p95_ms, ipopt_median_ms, ipopt_p95_ms;
+    speedup_median = ipopt_median / sqp_median, speedup_p95 = ipopt_p95 / sqp_p95;
+    objective_gap_rel: median over problems both solved of |J_sqp - J_ipopt| / |J_ipopt|
+    (objective_gap_rel_p95 and _max beside it); max_violation: the largest constraint
+    violation of an accepted SQP solution; problems: how many; plus sqp_osqp_plan_median_ms
+    (the whole plan() call), fallback counts per solver, and the problems compared.
+    The time budget is lifted for both (a benchmark measures, it does not fall back)."""
+    cfg = config if config is not None else MpcConfig()
+    big_budget = dataclasses.replace(cfg.solver, time_budget_ms=1e6)
+    sqp = MpcPlanner(dataclasses.replace(cfg, solver=dataclasses.replace(big_budget, name="sqp_osqp")), name="mpc-sqp")
+    ipo = MpcPlanner(dataclasses.replace(cfg, solver=dataclasses.replace(big_budget, name="ipopt")), name="mpc-ipopt")
+    sqp.reset()
+    ipo.reset()
+    t_sqp, t_ipo, t_plan, gaps, viol = [], [], [], [], []
+    fallbacks = {"sqp_osqp": 0, "ipopt": 0}
+    iters = {"sqp_osqp": [], "ipopt": []}
+    for inp in problems:
+        t0 = time.perf_counter()
+        r_s = sqp.plan(inp)
+        t_plan.append(1e3 * (time.perf_counter() - t0))
+        r_i = ipo.plan(inp)
+        ok_s = r_s.status in (PlanStatus.OK, PlanStatus.COMMAND_INFEASIBLE)
+        ok_i = r_i.status in (PlanStatus.OK, PlanStatus.COMMAND_INFEASIBLE)
+        fallbacks["sqp_osqp"] += not ok_s
+        fallbacks["ipopt"] += not ok_i
+        if r_s.status is not PlanStatus.INVALID_INPUT:
+            t_sqp.append(r_s.stats.solve_time_ms)
+            iters["sqp_osqp"].append(r_s.stats.iterations)
+        if r_i.status is not PlanStatus.INVALID_INPUT:
+            t_ipo.append(r_i.stats.solve_time_ms)
+            iters["ipopt"].append(r_i.stats.iterations)
+        if ok_s:
+            viol.append(r_s.stats.max_violation)
+        if ok_s and ok_i:
+            j_s = sum(r_s.stats.cost_terms.values())
+            j_i = sum(r_i.stats.cost_terms.values())
+            gaps.append(abs(j_s - j_i) / max(abs(j_i), 1e-9))
+    sm, s95, im, i95 = _pct(t_sqp, 50), _pct(t_sqp, 95), _pct(t_ipo, 50), _pct(t_ipo, 95)
+    return {
+        "sqp_osqp_median_ms": sm,
+        "sqp_osqp_p95_ms": s95,
+        "ipopt_median_ms": im,
+        "ipopt_p95_ms": i95,
+        "speedup_median": im / sm,
+        "speedup_p95": i95 / s95,
+        "objective_gap_rel": _pct(gaps, 50),
+        "objective_gap_rel_p95": _pct(gaps, 95),
+        "objective_gap_rel_max": float(max(gaps)) if gaps else float("nan"),
+        "max_violation": float(max(viol)) if viol else float("nan"),
+        "problems": len(problems),
+        "problems_compared": len(gaps),
+        "sqp_osqp_plan_median_ms": _pct(t_plan, 50),
+        "sqp_osqp_iterations_median": _pct(iters["sqp_osqp"], 50),
+        "ipopt_iterations_median": _pct(iters["ipopt"], 50),
+        "fallbacks": fallbacks,
+        "horizon_steps": cfg.n_steps,
+        "obstacle_slots": cfg.clearance.max_slots,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=150, help="synthetic problems to record")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", default=None, help="planner TOML (default: built-in defaults)")
+    ap.add_argument("--out", default=None, help="write the result JSON here")
+    args = ap.parse_args(argv)
+    cfg = MpcConfig.from_toml(args.config) if args.config else MpcConfig()
+    problems = synthetic_problems(args.steps, args.seed, config=cfg)
+    result = run_mpc_bench(problems, cfg)
+    text = json.dumps(result, indent=2)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,849 @@
+"""Model-predictive planner: kinematic bicycle, registered cost terms, SQP with OSQP (or IPOPT).
+
+The NLP (one per `PlanningInput`; `N = horizon_s / dt_s`, M obstacle-forecast slots):
+
+    min_w   sum_i weight_i * term_i(w; p)                       (planner.costs)
+    w = (x_0..x_N, u_0..u_{N-1}, s_obs (N, M), s_edge (N,))
+    s.t.    x_0 = ego state                                      (bounds)
+            x_{k+1} = f(x_k, u_k)                 k = 0..N-1     highway-env's explicit Euler
+            |u_k - u_{k-1}| <= rate * dt          k = 0..N-1     (u_{-1} = last applied input)
+            keepout_m(x_k) + s_obs[k, m] >= 1     k = 1..N       soft superellipse keep-out
+            -left_k <= lateral_k -+ s_edge[k] <= right_k          soft road edges
+            0 <= v_k <= v_max, input boxes, slacks >= 0          (bounds)
+
+where f: beta = atan(tan(delta)/2); x += v cos(psi + beta) dt; y += v sin(psi + beta) dt;
+psi += v sin(beta) / (L/2) dt; v += a dt. Every parameter p (reference-lane linearisation,
+target speeds, obstacle forecasts and their keep-out shapes, weights) is computed from the
+`PlanningInput` alone, by `build_problem`, never from a solver's warm start: SQP+OSQP and
+IPOPT therefore solve exactly the same NLP, and a benchmark can compare their objectives.
+
+SQP (real-time-iteration style): CasADi functions generated once at construction give the
+objective gradient, the constraints and their Jacobian (and the objective's Hessian, which
+for the convex terms of planner.costs is constant in w, so it is evaluated once per plan).
+One `osqp.OSQP` object is set up once with the fixed sparsity pattern; each iteration calls
+`update(q, l, u, Ax[, Px])`, warm-starts with the last duals, solves and checks the status.
+The primal guess is the previous solution shifted by the elapsed frames and rolled out from the
+current state. After the last iteration the inputs are clipped to their bounds and rolled
+out through the exact model, so the returned trajectory is dynamically consistent (the
+violation reported is that of the returned point).
+
+Fallback chain: solver failure / infeasible / NaN / violation too large / over the time
+budget -> the previous plan shifted (if consistent with the ego state and clear of every
+obstacle forecast) -> a braking trajectory.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from planner.config import MpcConfig
+from planner.costs import ACC, PSI, STEER, V, SymbolicProblem, get_cost_term
+from planner.numeric import Evaluator, compile_function
+from planner.types import (
+    EgoState,
+    LanePath,
+    Obstacle,
+    PlanningInput,
+    PlanResult,
+    PlanStats,
+    PlanStatus,
+    Trajectory,
+    braking_trajectory,
+)
+
+NX, NU = 4, 2
+_FAR_M = 1.0e5  # where empty obstacle slots are parked: their keep-out constraint is inactive
+# The exponent-4 superellipse through the corners (A, B) of a box with half-sizes A, B has
+# semi-axes 2**0.25 x (A, B): the keep-out then contains the whole box.
+_SUPER = 2.0**0.25
+
+
+def bicycle_step(state: np.ndarray, u: np.ndarray, dt: float, wheelbase: float) -> np.ndarray:
+    """One explicit-Euler step of highway-env's kinematic bicycle. state (4,) = (x [m], y [m],
+    heading [rad], speed [m/s]); u (2,) = (acceleration [m/s^2], steering [rad])."""
+    x, y, psi, v = state
+    beta = math.atan(0.5 * math.tan(u[1]))
+    return np.array([
+        x + v * math.cos(psi + beta) * dt,
+        y + v * math.sin(psi + beta) * dt,
+        psi + v * math.sin(beta) / (0.5 * wheelbase) * dt,
+        v + u[0] * dt,
+    ])
+
+
+def _bicycle_sym(x: ca.SX, u: ca.SX, dt: float, wheelbase: float) -> ca.SX:
+    beta = ca.atan(0.5 * ca.tan(u[STEER]))
+    return ca.vertcat(
+        x[0] + x[V] * ca.cos(x[PSI] + beta) * dt,
+        x[1] + x[V] * ca.sin(x[PSI] + beta) * dt,
+        x[PSI] + x[V] * ca.sin(beta) / (0.5 * wheelbase) * dt,
+        x[V] + u[ACC] * dt,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Per-problem parameters
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ProblemData:
+    """Numbers that define one NLP, all from the PlanningInput and the config.
+
+    x0 (4,); p (n_p,) the packed parameter vector; slot_keys: (obstacle_id, forecast index) of
+    each used slot, in slot order; slot_axes (M, 2) [m] keep-out semi-axes without margins
+    (the plain collision check of a fallback plan); slot_xy (N, M, 2), slot_heading (N, M);
+    notes: what was dropped or changed while building it.
+    """
+
+    x0: np.ndarray
+    u_prev: np.ndarray
+    p: np.ndarray
+    slot_keys: tuple[tuple[int, int], ...]
+    slot_axes: np.ndarray
+    slot_xy: np.ndarray
+    slot_heading: np.ndarray
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class _ParamLayout:
+    n: int
+    m: int
+    n_terms: int
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        n, m = self.n, self.m
+        return {
+            "u_prev": 2, "ref_xy": 2 * (n + 1), "ref_heading": n + 1, "v_target": n + 1, "v_nominal": n + 1,
+            "edge_right": n, "edge_left": n, "obs_xy": 2 * n * m, "obs_heading": n * m, "obs_axes": 2 * m,
+            "slot_weight": m, "weights": self.n_terms,
+        }
+
+    def slices(self) -> dict[str, slice]:
+        out, off = {}, 0
+        for k, s in self.sizes.items():
+            out[k] = slice(off, off + s)
+            off += s
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(self.sizes.values())
+
+
+def _forecast_track(ob: Obstacle, f_idx: int, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 2) [m] and headings (N,) [rad] of forecast f_idx at k dt, k = 1..N.
+    Beyond the forecast's end, continues at its last velocity (np.interp would freeze it)."""
+    fc = ob.forecasts[f_idx]
+    if abs(fc.dt_s - dt) < 1e-9 and fc.positions.shape[0] >= n:
+        return fc.positions[:n], fc.headings[:n]  # the common case: same sampling, long enough
+    times = fc.dt_s * np.arange(fc.positions.shape[0] + 1)
+    pts = np.vstack([[ob.x, ob.y], fc.positions])
+    hds = np.concatenate([[ob.heading], np.unwrap(np.concatenate([[ob.heading], fc.headings]))[1:]])
+    t = dt * np.arange(1, n + 1)
+    xy = np.stack([np.interp(t, times, pts[:, 0]), np.interp(t, times, pts[:, 1])], axis=-1)
+    head = np.interp(t, times, hds)
+    beyond = t > times[-1]
+    if np.any(beyond) and len(times) >= 2:
+        vel = (pts[-1] - pts[-2]) / max(times[-1] - times[-2], 1e-9)
+        xy[beyond] = pts[-1] + (t[beyond] - times[-1])[:, None] * vel
+    return xy, head
+
+
+def _constant_velocity_track(ob: Obstacle, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    t = dt * np.arange(1, n + 1)
+    return np.stack([ob.x + ob.vx * t, ob.y + ob.vy * t], axis=-1), np.full(n, ob.heading)
+
+
+def boxes_overlap(a: tuple[float, float, float, float, float], b: tuple[float, float, float, float, float]) -> bool:
+    """Separating-axis test for two boxes (x, y, heading, length, width) [m, rad]."""
+
+    def corners(x, y, h, length, width):
+        c, s = math.cos(h), math.sin(h)
+        loc = np.array([[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]])
+        return loc @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+    ca_, cb = corners(*a), corners(*b)
+    for h in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
+        axis = np.array([math.cos(h), math.sin(h)])
+        pa, pb = ca_ @ axis, cb @ axis
+        if pa.max() < pb.min() or pb.max() < pa.min():
+            return False
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# The NLP, built once per planner
+# --------------------------------------------------------------------------------------------
+
+
+class MpcNlp:
+    """The symbolic NLP and the CasADi functions the solvers call. Built once per config.
+
+    Decision vector layout (w): X as (x_0, .., x_N) each (x, y, psi, v); U as (u_0, ..,
+    u_{N-1}) each (a, delta); S_obs as (N, M) row-major (k = 1..N); S_edge (N,).
+    Constraint layout (g): dynamics (N, 4); input rates (N, 2); obstacles (N, M); edges (N, 2)
+    (right, left)."""
+
+    def __init__(self, config: MpcConfig) -> None:
+        self.config = config
+        n, m = config.n_steps, config.clearance.max_slots
+        self.n, self.m = n, m
+        self.term_names = tuple(config.weights)
+        self.weights = np.array([config.weights[t] for t in self.term_names], dtype=float)
+        self.param_layout = _ParamLayout(n, m, len(self.term_names))
+        self.param_slices = self.param_layout.slices()
+        dt, wb, lim = config.dt_s, config.wheelbase_m, config.limits
+
+        Xs = ca.SX.sym("X", NX, n + 1)
+        Us = ca.SX.sym("U", NU, n)
+        So = ca.SX.sym("S_obs", m, n)
+        Se = ca.SX.sym("S_edge", n, 1)
+        w = ca.vertcat(ca.vec(Xs), ca.vec(Us), ca.vec(So), Se)
+        self.nw = w.shape[0]
+        self.ix = 0
+        self.iu = NX * (n + 1)
+        self.iso = self.iu + NU * n
+        self.ise = self.iso + m * n
+
+        P = ca.SX.sym("p", self.param_layout.size)
+        sl = self.param_slices
+        u_prev = P[sl["u_prev"]]
+        ref_xy = ca.reshape(P[sl["ref_xy"]], 2, n + 1).T
+        ref_heading = P[sl["ref_heading"]]
+        v_target = P[sl["v_target"]]
+        v_nominal = P[sl["v_nominal"]]
+        edge_r = P[sl["edge_right"]]
+        edge_l = P[sl["edge_left"]]
+        obs_xy = P[sl["obs_xy"]]  # (k, m, 2) row-major
+        obs_head = P[sl["obs_heading"]]  # (k, m)
+        obs_axes = P[sl["obs_axes"]]  # (m, 2)
+        slot_w = P[sl["slot_weight"]]
+        weights = P[sl["weights"]]
+
+        prob = SymbolicProblem(
+            x=Xs.T, u=Us.T, s_obs=So.T, s_edge=Se, u_prev=u_prev, ref_xy=ref_xy, ref_heading=ref_heading,
+            v_target=v_target, v_nominal=v_nominal, slot_weight=slot_w, dt=dt, wheelbase=wb,
+        )
+
+        # Constraints, in the documented order.
+        dyn = [Xs[:, k + 1] - _bicycle_sym(Xs[:, k], Us[:, k], dt, wb) for k in range(n)]
+        rates = [Us[:, 0] - u_prev] + [Us[:, k] - Us[:, k - 1] for k in range(1, n)]
+        lateral = prob.lateral
+        obs, edge = [], []
+        for k in range(1, n + 1):
+            for j in range(m):
+                idx = (k - 1) * m + j
+                ox, oy = obs_xy[2 * idx], obs_xy[2 * idx + 1]
+                th = obs_head[idx]
+                dx, dy = Xs[0, k] - ox, Xs[1, k] - oy
+                lon = ca.cos(th) * dx + ca.sin(th) * dy
+                lat = -ca.sin(th) * dx + ca.cos(th) * dy
+                # A superellipse (exponent 4): nearly a rectangle, so in a long, headway-
+                # stretched keep-out a small lateral shift buys almost nothing and the ego
+                # slows down behind a car instead of squeezing past it (a plain ellipse made
+                # the ego drift to the road edge, measured). The 4th root keeps the measure
+                # distance-like; the 1e-12 keeps it differentiable at the centre.
+                h = ((lon / obs_axes[2 * j]) ** 4 + (lat / obs_axes[2 * j + 1]) ** 4 + 1e-12) ** 0.25
+                obs.append(h + So[j, k - 1])
+            edge.append(lateral[k] - Se[k - 1])
+            edge.append(lateral[k] + Se[k - 1])
+        g = ca.vertcat(*dyn, *rates, *obs, *edge)
+        self.ng = g.shape[0]
+        self.ig_dyn, self.ig_rate = 0, NX * n
+        self.ig_obs = self.ig_rate + NU * n
+        self.ig_edge = self.ig_obs + m * n
+
+        # Constraint bounds: parameters enter only through g's own expressions, except the
+        # road edges, whose bounds are parameters: the bound vectors are filled per problem.
+        self._lbg_const = np.concatenate([np.zeros(NX * n), np.tile([-lim.jerk_max_mps3 * dt, -lim.steer_rate_max_radps * dt], n),
+                                          np.ones(m * n), np.full(2 * n, -np.inf)])
+        self._ubg_const = np.concatenate([np.zeros(NX * n), np.tile([lim.jerk_max_mps3 * dt, lim.steer_rate_max_radps * dt], n),
+                                          np.full(m * n, np.inf), np.full(2 * n, np.inf)])
+        # Edge rows: right row  lateral - s <= right  ;  left row  lateral + s >= -left.
+        self._edge_right_rows = self.ig_edge + 2 * np.arange(n)
+        self._edge_left_rows = self.ig_edge + 2 * np.arange(n) + 1
+
+        lbx = np.full(self.nw, -np.inf)
+        ubx = np.full(self.nw, np.inf)
+        v_idx = self.ix + NX * np.arange(n + 1) + V
+        lbx[v_idx], ubx[v_idx] = 0.0, lim.speed_max_mps
+        a_idx = self.iu + NU * np.arange(n) + ACC
+        d_idx = self.iu + NU * np.arange(n) + STEER
+        lbx[a_idx], ubx[a_idx] = lim.accel_min_mps2, lim.accel_max_mps2
+        lbx[d_idx], ubx[d_idx] = -lim.steer_max_rad, lim.steer_max_rad
+        lbx[self.iso:] = 0.0
+        self._lbx_const, self._ubx_const = lbx, ubx
+
+        term_exprs = [get_cost_term(t)(prob) for t in self.term_names]
+        terms = ca.vertcat(*term_exprs)
+        f = ca.dot(weights, terms)
+        self.f_sym, self.g_sym, self.w_sym, self.p_sym = f, g, w, P
+
+        jac_g = ca.jacobian(g, w)
+        A = ca.vertcat(jac_g, ca.SX.eye(self.nw))  # constraints, then the variable bounds
+        H = ca.triu(ca.hessian(f, w)[0])
+        self.hessian_constant = not ca.depends_on(H, w)
+        self.A_sparsity = A.sparsity()
+        self.P_sparsity = H.sparsity()
+        f_fun = ca.Function("mpc_objective", [w, P], [f])
+        g_fun = ca.Function("mpc_constraints", [w, P], [g])
+        terms_fun = ca.Function("mpc_terms", [w, P], [terms])
+        qp_fun = ca.Function("mpc_qp_data", [w, P], [ca.gradient(f, w), g, ca.vertcat(*A.nonzeros())])
+        hess_fun = ca.Function("mpc_hessian", [w, P], [ca.vertcat(*H.nonzeros())])
+        self.notes: list[str] = []
+        if config.solver.compile_functions:
+            qp_fun, note = compile_function(qp_fun)
+            if note:
+                self.notes.append(note)
+            else:
+                g_fun, _ = compile_function(g_fun)
+        self.f_fun, self.g_fun, self.terms_fun = Evaluator(f_fun), Evaluator(g_fun), Evaluator(terms_fun)
+        self.qp_fun, self.hess_fun = Evaluator(qp_fun), Evaluator(hess_fun)
+        self._ipopt = None
+
+        # Shift maps (index of the source entry for each entry of a shifted vector), built per
+        # shift size on demand; cached because the layout never changes.
+        self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    # -- parameters ---------------------------------------------------------------------------
+
+    def bounds(self, data: ProblemData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """lbg, ubg, lbx, ubx for one problem."""
+        lbg, ubg = self._lbg_const.copy(), self._ubg_const.copy()
+        sl = self.param_slices
+        ubg[self._edge_right_rows] = data.p[sl["edge_right"]]
+        lbg[self._edge_left_rows] = -data.p[sl["edge_left"]]
+        lbx, ubx = self._lbx_const.copy(), self._ubx_const.copy()
+        lbx[:NX] = ubx[:NX] = data.x0
+        return lbg, ubg, lbx, ubx
+
+    def violation(self, w: np.ndarray, data: ProblemData, bounds=None) -> float:
+        """Largest constraint or bound violation at w (same units as each constraint)."""
+        lbg, ubg, lbx, ubx = bounds if bounds is not None else self.bounds(data)
+        g = self.g_fun(w, data.p)[0]
+        viol = max(float(np.max(lbg - g, initial=0.0)), float(np.max(g - ubg, initial=0.0)),
+                   float(np.max(lbx - w, initial=0.0)), float(np.max(w - ubx, initial=0.0)))
+        return viol if np.isfinite(viol) else float("inf")
+
+    def objective(self, w: np.ndarray, data: ProblemData) -> float:
+        return float(self.f_fun(w, data.p)[0][0])
+
+    def term_costs(self, w: np.ndarray, data: ProblemData) -> dict[str, float]:
+        """Weighted cost of each configured term at w."""
+        vals = self.terms_fun(w, data.p)[0] * self.weights
+        return {t: float(v) for t, v in zip(self.term_names, vals)}
+
+    # -- primal guesses -----------------------------------------------------------------------
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (N+1, 4) and inputs (N, 2) of w."""
+        X = w[: self.iu].reshape(self.n + 1, NX)
+        U = w[self.iu: self.iso].reshape(self.n, NU)
+        return X, U
+
+    def project(self, U: np.ndarray, data: ProblemData) -> np.ndarray:
+        """A primal point from inputs U (N, 2): clipped to their bounds (and so that speed stays
+        in [0, v_max]), rolled out exactly from x0, slacks set to the smallest feasible values.
+        The result satisfies dynamics, bounds and soft constraints exactly; only rate limits
+        can be off (by the QP tolerance)."""
+        cfg, lim = self.config, self.config.limits
+        dt, half_l = cfg.dt_s, 0.5 * cfg.wheelbase_m
+        U = np.array(U, dtype=float)
+        U[:, ACC] = np.clip(U[:, ACC], lim.accel_min_mps2, lim.accel_max_mps2)
+        U[:, STEER] = np.clip(U[:, STEER], -lim.steer_max_rad, lim.steer_max_rad)
+        # Plain floats: a numpy-per-step rollout costs ~10x more at this size.
+        beta = np.arctan(0.5 * np.tan(U[:, STEER])).tolist()
+        acc = U[:, ACC].tolist()
+        x, y, psi, v = (float(c) for c in data.x0)
+        X = [x, y, psi, v]
+        vmax = lim.speed_max_mps
+        for k in range(self.n):
+            a = min(max(acc[k], -v / dt), (vmax - v) / dt)
+            acc[k] = a
+            b = beta[k]
+            x += v * math.cos(psi + b) * dt
+            y += v * math.sin(psi + b) * dt
+            psi += v * math.sin(b) / half_l * dt
+            v = min(max(v + a * dt, 0.0), vmax)  # the clamp only absorbs rounding
+            X += (x, y, psi, v)
+        U[:, ACC] = acc
+        w = np.concatenate([X, U.ravel(), np.zeros(self.nw - self.iso)])
+        g = self.g_fun(w, data.p)[0]
+        h = g[self.ig_obs: self.ig_edge]
+        w[self.iso: self.ise] = np.maximum(0.0, 1.0 - h)
+        lat = g[self._edge_right_rows]  # with zero slack both edge rows equal the lateral offset
+        sl = self.param_slices
+        w[self.ise:] = np.maximum(0.0, np.maximum(lat - data.p[sl["edge_right"]], -data.p[sl["edge_left"]] - lat))
+        return w
+
+    def tracking_guess(self, data: ProblemData) -> np.ndarray:
+        """Inputs (N, 2) of a simple rate-limited tracker of the reference (Stanley-style
+        steering, proportional speed control), ignoring obstacles: the cold-start guess.
+        Zero inputs would leave a car that starts off-centre or askew far from the optimum,
+        and OSQP then needs thousands of ADMM iterations for the first QP (measured)."""
+        cfg, lim = self.config, self.config.limits
+        dt, half_l = cfg.dt_s, 0.5 * cfg.wheelbase_m
+        sl = self.param_slices
+        ref = data.p[sl["ref_xy"]].reshape(self.n + 1, 2)
+        th = data.p[sl["ref_heading"]]
+        v_tgt = data.p[sl["v_target"]]
+        x, y, psi, v = (float(c) for c in data.x0)
+        a_prev, d_prev = float(data.u_prev[0]), float(data.u_prev[1])
+        da, dd = lim.jerk_max_mps3 * dt, lim.steer_rate_max_radps * dt
+        U = np.empty((self.n, NU))
+        for k in range(self.n):
+            c, s_ = math.cos(th[k]), math.sin(th[k])
+            e = -s_ * (x - ref[k, 0]) + c * (y - ref[k, 1])  # + = right of the lane
+            d_des = -(psi - th[k]) - math.atan(0.5 * e / (v + 1.0))  # steer back toward the lane
+            d = min(max(d_des, d_prev - dd, -lim.steer_max_rad), d_prev + dd, lim.steer_max_rad)
+            a_des = 0.5 * (v_tgt[k] - v)
+            a = min(max(a_des, a_prev - da, lim.accel_min_mps2, -v / dt), a_prev + da, lim.accel_max_mps2)
+            U[k] = (a, d)
+            b = math.atan(0.5 * math.tan(d))
+            x += v * math.cos(psi + b) * dt
+            y += v * math.sin(psi + b) * dt
+            psi += v * math.sin(b) / half_l * dt
+            v = max(v + a * dt, 0.0)
+            a_prev, d_prev = a, d
+        return U
+
+    def shift_maps(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Index maps (for w and for the OSQP duals [g rows, bound rows]) that advance a
+        solution by `steps` stages, holding the last stage."""
+        if steps in self._shift_cache:
+            return self._shift_cache[steps]
+        n, m = self.n, self.m
+
+        def stage_block(offset: int, n_stages: int, width: int) -> np.ndarray:
+            k = np.minimum(np.arange(n_stages) + steps, n_stages - 1)
+            return (offset + width * k[:, None] + np.arange(width)[None, :]).ravel()
+
+        w_map = np.concatenate([stage_block(self.ix, n + 1, NX), stage_block(self.iu, n, NU),
+                                stage_block(self.iso, n, m), stage_block(self.ise, n, 1)])
+        g_map = np.concatenate([stage_block(self.ig_dyn, n, NX), stage_block(self.ig_rate, n, NU),
+                                stage_block(self.ig_obs, n, m), stage_block(self.ig_edge, n, 2)])
+        y_map = np.concatenate([g_map, self.ng + w_map])
+        self._shift_cache[steps] = (w_map, y_map)
+        return w_map, y_map
+
+    # -- IPOPT --------------------------------------------------------------------------------
+
+    def ipopt(self):
+        if self._ipopt is None:
+            s = self.config.solver
+            opts = {
+                "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.tol": s.ipopt_tol, "ipopt.max_iter": s.ipopt_max_iter,
+                "ipopt.constr_viol_tol": 1e-6,
+                "error_on_fail": False,
+            }
+            self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", {"x": self.w_sym, "p": self.p_sym, "f": self.f_sym, "g": self.g_sym}, opts)
+        return self._ipopt
+
+
+# --------------------------------------------------------------------------------------------
+# Problem construction from a PlanningInput
+# --------------------------------------------------------------------------------------------
+
+
+def _sanitize_lane(lane: LanePath) -> bool:
+    return bool(np.all(np.isfinite(lane.points)) and np.all(np.isfinite(lane.headings)) and np.all(np.isfinite(lane.s)))
+
+
+def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> ProblemData:
+    """The parameters of the NLP for one input (pure function of the input and the config).
+
+    The reference lane is linearised about a nominal motion: from the ego's arc length on the
+    lane, the speed moves toward the target at 1.5 m/s^2 (2 m/s^2 when slowing). Obstacle
+    forecasts are sampled at k dt; the M closest to the nominal motion (over the horizon) get
+    the slots, ordered by (obstacle id, forecast index) so a slot keeps its meaning across
+    frames and the warm start's slacks and duals can follow it.
+    """
+    cfg, cl, lim = nlp.config, nlp.config.clearance, nlp.config.limits
+    n, m, dt = nlp.n, nlp.m, cfg.dt_s
+    ego = inp.ego
+    notes: list[str] = []
+    v0 = min(max(ego.speed, 0.0), lim.speed_max_mps)
+    if ego.speed < 0.0:
+        notes.append(f"ego speed {ego.speed:.3g} m/s < 0 clamped to 0")
+    x0 = np.array([ego.x, ego.y, ego.heading, v0])
+    # The last applied inputs, clipped into the configured box: otherwise a tighter config
+    # than the simulator's range would make the first rate constraint infeasible.
+    u_prev = np.array([np.clip(ego.acceleration, lim.accel_min_mps2, lim.accel_max_mps2),
+                       np.clip(ego.steering, -lim.steer_max_rad, lim.steer_max_rad)])
+
+    s0, lat0, _ = reference.project(x0[:2])
+    cruise = min(cfg.cruise_speed_mps, lim.speed_max_mps)
+    k_dt = dt * np.arange(n + 1)
+    # Target speeds first along a constant-speed guess, then along the nominal motion itself.
+    v_tgt = np.minimum(cruise, reference.value_at("speed_limit_mps", s0 + v0 * k_dt))
+    v_nom_l = [v0]
+    for k in range(n):  # plain floats: 30 steps
+        vk = v_nom_l[-1]
+        v_nom_l.append(vk + min(max(float(v_tgt[k]) - vk, -2.0 * dt), 1.5 * dt))
+    v_nom = np.array(v_nom_l)
+    s_nom = s0 + np.concatenate([[0.0], np.cumsum(v_nom[:-1] * dt)])
+    v_tgt = np.minimum(cruise, reference.value_at("speed_limit_mps", s_nom))
+    ref_xy, ref_heading = reference.sample(s_nom)
+    # Headings near the ego's, so heading errors are small angles, not 2 pi jumps.
+    ref_heading = ref_heading + 2 * np.pi * np.round((ego.heading - ref_heading) / (2 * np.pi))
+    half_w = 0.5 * ego.width + cl.edge_margin_m
+    edge_right = np.maximum(reference.value_at("right_edge_m", s_nom[1:]) - half_w, 0.0)
+    edge_left = np.maximum(reference.value_at("left_edge_m", s_nom[1:]) - half_w, 0.0)
+
+    # Nominal ego positions for slot ranking: the reference points plus today's lateral offset
+    # fading out over the horizon (how a lane change would go).
+    normal = np.stack([-np.sin(ref_heading), np.cos(ref_heading)], axis=-1)
+    fade = 1.0 - np.arange(n + 1) / n
+    nominal_xy = ref_xy + (lat0 * fade)[:, None] * normal
+
+    candidates = []
+    for ob in inp.obstacles:
+        half_long = 0.5 * (ob.length + ego.length)
+        half_lat = 0.5 * (ob.width + ego.width)
+        tracks = [(j, *_forecast_track(ob, j, n, dt), fc.probability) for j, fc in enumerate(ob.forecasts)
+                  if np.all(np.isfinite(fc.positions)) and np.all(np.isfinite(fc.headings)) and np.isfinite(fc.probability)]
+        if not tracks:
+            # No usable forecast: constant velocity, so the obstacle is never ignored.
+            tracks = [(-1, *_constant_velocity_track(ob, n, dt), 1.0)]
+            if ob.forecasts:
+                notes.append(f"obstacle {ob.obstacle_id}: non-finite forecasts replaced by constant velocity")
+        for j, xy, head, prob in tracks:
+            d = float(np.min(np.hypot(*(xy - nominal_xy[1:]).T)))
+            if d <= cl.range_m:
+                candidates.append((d, ob.obstacle_id, j, xy, head, float(np.clip(prob, 0.0, 1.0)), half_long, half_lat))
+    candidates.sort(key=lambda c: (c[0], -c[5]))
+    if len(candidates) > m:
+        notes.append(f"{len(candidates) - m} obstacle forecasts beyond the {m} slots ignored (farthest first)")
+    chosen = sorted(candidates[:m], key=lambda c: (c[1], c[2]))
+
+    slot_xy = np.tile(x0[:2] + _FAR_M, (n, m, 1))
+    slot_head = np.zeros((n, m))
+    axes = np.ones((m, 2))
+    plain_axes = np.ones((m, 2))
+    slot_weight = np.zeros(m)
+    keys = []
+    for j, (_, oid, fidx, xy, head, prob, hl, hw) in enumerate(chosen):
+        slot_xy[:, j] = xy
+        slot_head[:, j] = head
+        axes[j] = (_SUPER * hl + cl.margin_long_m + cl.headway_s * v0, _SUPER * hw + cl.margin_lat_m)
+        plain_axes[j] = (_SUPER * hl, _SUPER * hw)
+        slot_weight[j] = prob
+        keys.append((oid, fidx))
+
+    sl = nlp.param_slices
+    p = np.empty(nlp.param_layout.size)
+    p[sl["u_prev"]] = u_prev
+    p[sl["ref_xy"]] = ref_xy.ravel()  # (N+1, 2) row-major == (2, N+1) column-major
+    p[sl["ref_heading"]] = ref_heading
+    p[sl["v_target"]] = v_tgt
+    p[sl["v_nominal"]] = v_nom
+    p[sl["edge_right"]] = edge_right
+    p[sl["edge_left"]] = edge_left
+    p[sl["obs_xy"]] = slot_xy.ravel()
+    p[sl["obs_heading"]] = slot_head.ravel()
+    p[sl["obs_axes"]] = axes.ravel()
+    p[sl["slot_weight"]] = slot_weight
+    p[sl["weights"]] = nlp.weights
+    return ProblemData(x0=x0, u_prev=u_prev, p=p, slot_keys=tuple(keys), slot_axes=plain_axes,
+                       slot_xy=slot_xy, slot_heading=slot_head, notes=tuple(notes))
+
+
+# --------------------------------------------------------------------------------------------
+# The planner
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MpcState:
+    """What the planner carries from one frame to the next (explicit, so a test can build it):
+    time_s [s] of the last solved problem, w its solution, y the OSQP duals (None for IPOPT),
+    slot_keys of that problem, trajectory the last plan returned, shifted_count the frames in a
+    row that used the shifted-plan fallback."""
+
+    time_s: float
+    w: np.ndarray | None
+    y: np.ndarray | None
+    slot_keys: tuple[tuple[int, int], ...]
+    trajectory: Trajectory
+    shifted_count: int = 0
+
+
+@dataclass(frozen=True)
+class SolveOutcome:
+    """One solver run: ok, w (the projected solution), objective, violation, iterations,
+    solve_time_ms [ms], reason (why not ok), duals y (OSQP only)."""
+
+    ok: bool
+    w: np.ndarray | None
+    objective: float = float("nan")
+    violation: float = float("inf")
+    iterations: int = 0
+    solve_time_ms: float = 0.0
+    reason: str = ""
+    y: np.ndarray | None = field(default=None, repr=False)
+
+
+class MpcPlanner:
+    """The MPC planner (implements planner.types.Planner). `MpcPlanner(config)`; `reset()`
+    before an episode; `plan(inp) -> PlanResult` each frame, never raising on bad input."""
+
+    def __init__(self, config: MpcConfig | None = None, *, name: str = "mpc") -> None:
+        self.config = config if config is not None else MpcConfig()
+        self.name = name
+        self.nlp = MpcNlp(self.config)
+        self.state: MpcState | None = None
+        self._osqp: osqp.OSQP | None = None
+        if self.config.solver.name == "sqp_osqp":
+            self._setup_osqp()
+        else:
+            self.nlp.ipopt()
+        self.last_problem: ProblemData | None = None
+
+    def reset(self) -> None:
+        self.state = None
+
+    # -- OSQP setup, once ----------------------------------------------------------------------
+
+    def _setup_osqp(self) -> None:
+        nlp, s = self.nlp, self.config.solver
+        A_sp, P_sp = nlp.A_sparsity, nlp.P_sparsity
+        # Placeholder values: nonzero everywhere in the pattern, so no entry is dropped at setup
+        # (updates must keep the same number of nonzeros); P's placeholder is diagonally
+        # dominant so setup sees a convex problem.
+        a_data = np.ones(A_sp.nnz())
+        A = sp.csc_matrix((a_data, np.array(A_sp.row()), np.array(A_sp.colind())), shape=(A_sp.size1(), A_sp.size2()))
+        p_rows, p_col = np.array(P_sp.row()), np.array(P_sp.colind())
+        cols = np.repeat(np.arange(P_sp.size2()), np.diff(p_col))
+        p_data = np.where(p_rows == cols, float(P_sp.size2()), 1e-3)
+        P = sp.csc_matrix((p_data, p_rows, p_col), shape=(P_sp.size1(), P_sp.size2()))
+        self._osqp = osqp.OSQP()
+        self._osqp.setup(P, np.zeros(nlp.nw), A, -np.ones(A.shape[0]), np.ones(A.shape[0]),
+                         verbose=False, eps_abs=s.osqp_eps_abs, eps_rel=s.osqp_eps_rel, max_iter=s.osqp_max_iter,
+                         polishing=False, warm_starting=True, adaptive_rho=True, check_termination=5)
+
+    # -- the step -----------------------------------------------------------------------------
+
+    def plan(self, inp: PlanningInput) -> PlanResult:
+        """1. validate the input; 2. build the NLP's parameters; 3. warm start from the shifted
+        previous solution; 4. solve; 5. accept, or fall back (shifted plan, then braking)."""
+        cfg = self.config
+        try:
+            bad = self._invalid_reason(inp)
+        except Exception as exc:  # a malformed input must not escape as an exception
+            bad = f"malformed input: {exc!r}"
+        if bad is not None:
+            self.state = None
+            traj = braking_trajectory(inp.ego if isinstance(getattr(inp, "ego", None), EgoState) else EgoState(0, 0, 0, 0),
+                                      cfg.horizon_s, cfg.dt_s, cfg.brake_decel_mps2)
+            return PlanResult(PlanStatus.INVALID_INPUT, traj, PlanStats(fallback="brake", reason=bad, solver=cfg.solver.name))
+
+        notes: list[str] = []
+        obstacles = tuple(ob for ob in inp.obstacles if ob.is_finite())
+        if len(obstacles) != len(inp.obstacles):
+            notes.append(f"{len(inp.obstacles) - len(obstacles)} non-finite obstacles dropped")
+        reference = inp.reference
+        if not inp.command_feasible:
+            reference = inp.current_lane  # the contract: keep the current lane
+            notes.append(f"command {inp.command.value} infeasible: keeping the current lane")
+        inp_clean = PlanningInput(inp.time_s, inp.ego, obstacles, reference, inp.current_lane, inp.command,
+                                  inp.left_lane, inp.right_lane, inp.command_feasible, inp.dt_s)
+
+        try:
+            data = build_problem(self.nlp, inp_clean, reference)
+            self.last_problem = data
+            notes.extend(data.notes)
+            w0, y0 = self._warm_start(inp.time_s, data)
+            outcome = self._solve(data, w0, y0)
+        except Exception as exc:  # numerical trouble in CasADi/OSQP must become a fallback
+            data, outcome = None, SolveOutcome(False, None, reason=f"solver exception: {exc!r}")
+
+        if outcome.ok:
+            traj = self._trajectory(outcome.w)
+            self.state = MpcState(inp.time_s, outcome.w, outcome.y, data.slot_keys, traj, 0)
+            status = PlanStatus.OK if inp.command_feasible else PlanStatus.COMMAND_INFEASIBLE
+            stats = PlanStats(outcome.solve_time_ms, outcome.iterations, self.nlp.term_costs(outcome.w, data),
+                              outcome.violation, None, "; ".join([r for r in (outcome.reason, *notes) if r]), cfg.solver.name)
+            return PlanResult(status, traj, stats)
+        return self._fallback(inp, data, outcome, notes)
+
+    def _invalid_reason(self, inp: PlanningInput) -> str | None:
+        ego = inp.ego
+        if not ego.is_finite() or not (np.isfinite(ego.length) and np.isfinite(ego.width)):
+            return "ego state is not finite"
+        for name, lane in (("reference", inp.reference), ("current_lane", inp.current_lane)):
+            if not _sanitize_lane(lane):
+                return f"{name} lane geometry is not finite"
+        for ob in inp.obstacles:
+            if ob.is_finite() and boxes_overlap((ego.x, ego.y, ego.heading, ego.length, ego.width),
+                                                (ob.x, ob.y, ob.heading, ob.length, ob.width)):
+                return f"obstacle {ob.obstacle_id} overlaps the ego at t=0"
+        return None
+
+    def _warm_start(self, time_s: float, data: ProblemData) -> tuple[np.ndarray, np.ndarray | None]:
+        nlp = self.nlp
+        st = self.state
+        steps = None
+        if st is not None and st.w is not None:
+            steps = int(round((time_s - st.time_s) / self.config.dt_s))
+            if not 1 <= steps <= nlp.n:
+                steps = None
+        if steps is None:
+            return nlp.project(nlp.tracking_guess(data), data), None
+        w_map, y_map = nlp.shift_maps(steps)
+        _, U = nlp.unpack(st.w[w_map])
+        w0 = nlp.project(U, data)
+        y0 = None
+        if st.y is not None:
+            y0 = st.y[y_map]
+            # Obstacle slots follow their (id, forecast) key; a new key starts with zero duals.
+            old = {k: j for j, k in enumerate(st.slot_keys)}
+            obs_rows = nlp.ig_obs + nlp.m * np.arange(nlp.n)[:, None] + np.arange(nlp.m)[None, :]  # (N, M)
+            src_rows = st.y[y_map][obs_rows]  # shifted, in old slot order
+            new_obs = np.zeros_like(src_rows)
+            for j, key in enumerate(data.slot_keys):
+                if key in old:
+                    new_obs[:, j] = src_rows[:, old[key]]
+            y0[obs_rows] = new_obs
+        return w0, y0
+
+    def _solve(self, data: ProblemData, w0: np.ndarray, y0: np.ndarray | None) -> SolveOutcome:
+        if self.config.solver.name == "ipopt":
+            return self._solve_ipopt(data, w0)
+        return self._solve_sqp(data, w0, y0)
+
+    def _solve_sqp(self, data: ProblemData, w0: np.ndarray, y0: np.ndarray | None) -> SolveOutcome:
+        nlp, s = self.nlp, self.config.solver
+        t0 = time.perf_counter()
+        budget_s = s.time_budget_ms * 1e-3
+        bounds = nlp.bounds(data)
+        lbg, ubg, lbx, ubx = bounds
+        w = w0.copy()
+        qp = self._osqp
+        Px = nlp.hess_fun(w, data.p)[0].copy()
+        y = y0
+        it = 0
+        note = ""
+        for it in range(1, s.sqp_iterations + 1):
+            if not nlp.hessian_constant and it > 1:
+                Px = nlp.hess_fun(w, data.p)[0].copy()
+            grad, g, Ax = nlp.qp_fun(w, data.p)
+            l = np.concatenate([lbg - g, lbx - w])
+            u = np.concatenate([ubg - g, ubx - w])
+            if it == 1 or not nlp.hessian_constant:
+                qp.update(q=grad, l=l, u=u, Px=Px, Ax=Ax)
+            else:
+                qp.update(q=grad, l=l, u=u, Ax=Ax)
+            qp.warm_start(x=np.zeros(nlp.nw), y=y if y is not None else np.zeros(nlp.ng + nlp.nw))
+            res = qp.solve(raise_error=False)
+            # OSQP 1.x returns a finite but meaningless x on failure: the status decides.
+            if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+                if it > 1:
+                    # Earlier iterations were solved: keep their iterate (real-time iteration:
+                    # every solved QP step is an improvement), projected and judged below.
+                    note = f"OSQP status '{res.info.status}' at SQP iteration {it}: kept iteration {it - 1}"
+                    it -= 1
+                    break
+                return SolveOutcome(False, None, iterations=it, solve_time_ms=1e3 * (time.perf_counter() - t0),
+                                    reason=f"OSQP status '{res.info.status}' at SQP iteration {it}")
+            d = res.x
+            if not np.all(np.isfinite(d)):
+                return SolveOutcome(False, None, iterations=it, solve_time_ms=1e3 * (time.perf_counter() - t0),
+                                    reason=f"non-finite QP step at SQP iteration {it}")
+            w = w + d
+            y = res.y
+            if float(np.max(np.abs(d))) < s.sqp_tol:
+                break
+            if time.perf_counter() - t0 > budget_s:
+                break
+        _, U = nlp.unpack(w)
+        w = nlp.project(U, data)
+        elapsed_ms = 1e3 * (time.perf_counter() - t0)
+        return self._judge(w, data, it, elapsed_ms, y, bounds, note)
+
+    def _solve_ipopt(self, data: ProblemData, w0: np.ndarray) -> SolveOutcome:
+        nlp = self.nlp
+        lbg, ubg, lbx, ubx = bounds = nlp.bounds(data)
+        solver = nlp.ipopt()
+        t0 = time.perf_counter()
+        sol = solver(x0=w0, p=data.p, lbg=lbg, ubg=ubg, lbx=lbx, ubx=ubx)
+        st = solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        iters = int(st.get("iter_count", 0))
+        if not st.get("success", False) or not np.all(np.isfinite(w)):
+            return SolveOutcome(False, None, iterations=iters, solve_time_ms=1e3 * (time.perf_counter() - t0),
+                                reason=f"IPOPT status '{st.get('return_status', '?')}'")
+        _, U = nlp.unpack(w)
+        w = nlp.project(U, data)
+        return self._judge(w, data, iters, 1e3 * (time.perf_counter() - t0), None, bounds)
+
+    def _judge(self, w, data, iterations, elapsed_ms, y, bounds, note: str = "") -> SolveOutcome:
+        s = self.config.solver
+        if not np.all(np.isfinite(w)):
+            return SolveOutcome(False, None, iterations=iterations, solve_time_ms=elapsed_ms, reason="non-finite solution")
+        viol = self.nlp.violation(w, data, bounds)
+        obj = self.nlp.objective(w, data)
+        if viol > s.max_violation:
+            return SolveOutcome(False, w, obj, viol, iterations, elapsed_ms, f"constraint violation {viol:.3g} > {s.max_violation:g}")
+        if elapsed_ms > s.time_budget_ms:
+            return SolveOutcome(False, w, obj, viol, iterations, elapsed_ms,
+                                f"over the time budget ({elapsed_ms:.1f} ms > {s.time_budget_ms:g} ms)")
+        return SolveOutcome(True, w, obj, viol, iterations, elapsed_ms, note, y)
+
+    def _trajectory(self, w: np.ndarray) -> Trajectory:
+        X, U = self.nlp.unpack(w)
+        t = self.config.dt_s * np.arange(self.nlp.n + 1)
+        a = np.append(U[:, ACC], U[-1, ACC])
+        d = np.append(U[:, STEER], U[-1, STEER])
+        return Trajectory(t, X[:, 0].copy(), X[:, 1].copy(), X[:, PSI].copy(), X[:, V].copy(), a, d)
+
+    # -- fallbacks ----------------------------------------------------------------------------
+
+    def _fallback(self, inp: PlanningInput, data: ProblemData | None, outcome: SolveOutcome, notes: list[str]) -> PlanResult:
+        cfg = self.config
+        reason = "; ".join([outcome.reason, *notes])
+        st = self.state
+        stats_common = dict(solve_time_ms=outcome.solve_time_ms, iterations=outcome.iterations,
+                            max_violation=outcome.violation if np.isfinite(outcome.violation) else 0.0, solver=cfg.solver.name)
+        if st is not None and data is not None and st.shifted_count < cfg.max_shifted_fallbacks:
+            steps = int(round((inp.time_s - st.time_s) / cfg.dt_s))
+            if 1 <= steps <= self.nlp.n // 2:
+                shifted = st.trajectory.shifted(steps)
+                ok, why = self._shifted_plan_usable(shifted, inp.ego, data)
+                if ok:
+                    # Keep the unshifted w/time so the next warm start shifts from the real solution.
+                    self.state = MpcState(st.time_s, st.w, st.y, st.slot_keys, st.trajectory, st.shifted_count + 1)
+                    # The shifted plan itself is returned relative to now.
+                    return PlanResult(PlanStatus.FALLBACK_SHIFTED, shifted,
+                                      PlanStats(fallback="shifted", reason=reason, **stats_common))
+                reason += f"; shifted plan unusable: {why}"
+        self.state = None
+        traj = braking_trajectory(inp.ego, cfg.horizon_s, cfg.dt_s, cfg.brake_decel_mps2)
+        return PlanResult(PlanStatus.FALLBACK_BRAKE, traj, PlanStats(fallback="brake", reason=reason, **stats_common))
+
+    def _shifted_plan_usable(self, traj: Trajectory, ego: EgoState, data: ProblemData) -> tuple[bool, str]:
+        if not traj.is_finite():
+            return False, "not finite"
+        if traj.horizon_s < self.config.horizon_s - 1e-9:
+            return False, "too short"
+        if math.hypot(traj.x[0] - ego.x, traj.y[0] - ego.y) > 2.0 or abs(traj.speed[0] - ego.speed) > 2.0:
+            return False, "too far from the ego state"
+        n = min(self.nlp.n, traj.t_s.size - 1)
+        for j, key in enumerate(data.slot_keys):
+            xy, head = data.slot_xy[:n, j], data.slot_heading[:n, j]
+            d = np.stack([traj.x[1:n + 1], traj.y[1:n + 1]], axis=-1) - xy
+            lon = np.cos(head) * d[:, 0] + np.sin(head) * d[:, 1]
+            lat = -np.sin(head) * d[:, 0] + np.cos(head) * d[:, 1]
+            if np.any((lon / data.slot_axes[j, 0]) ** 4 + (lat / data.slot_axes[j, 1]) ** 4 < 1.0):
+                return False, f"hits obstacle {key[0]}"
+        return True, ""

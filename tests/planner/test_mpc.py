@@ -1,0 +1,227 @@
+"""The MPC planner: model, bounds, bad inputs, fallbacks, IPOPT agreement, cost-set swaps."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from planner.config import MpcConfig
+from planner.mpc import MpcPlanner, bicycle_step, boxes_overlap
+from planner.smoothing import SmoothingStatus, TrajectorySmoother
+from planner.synthetic import constant_velocity_obstacle, lane_input, record_sequence, straight_lanes
+from planner.types import CommandKind, EgoState, Planner, PlanStatus
+from tests.planner.conftest import make_config
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "planner"
+LANES = straight_lanes(3)
+SOLVED = (PlanStatus.OK, PlanStatus.COMMAND_INFEASIBLE)
+
+
+def _inp(ego=None, obstacles=(), command=CommandKind.KEEP_LANE, t=0.0):
+    ego = ego if ego is not None else EgoState(0.0, 4.0, 0.0, 22.0)
+    return lane_input(t, ego, tuple(obstacles), LANES, command)
+
+
+def _check_safe_trajectory(traj, cfg: MpcConfig):
+    assert traj.is_finite()
+    assert traj.horizon_s >= 3.0 - 1e-9
+    assert abs(traj.dt_s - 0.1) < 1e-9
+    assert np.all(traj.speed >= -1e-9)
+
+
+def test_protocol(sqp_planner):
+    assert isinstance(sqp_planner, Planner)
+
+
+def test_model_matches_highway_env():
+    from highway_env.vehicle.kinematics import Vehicle
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x, y, h, v = rng.uniform(-50, 50), rng.uniform(-8, 8), rng.uniform(-1, 1), rng.uniform(0, 30)
+        a, d = rng.uniform(-5, 5), rng.uniform(-0.7, 0.7)
+        veh = Vehicle(None, [x, y], h, v)
+        veh.act({"acceleration": a, "steering": d})
+        veh.step(0.1)
+        ours = bicycle_step(np.array([x, y, h, v]), np.array([a, d]), 0.1, 5.0)
+        np.testing.assert_allclose(ours, [*veh.position, veh.heading, veh.speed], atol=1e-12)
+
+
+def test_lane_change_reaches_target_lane(sqp_planner):
+    sqp_planner.reset()
+    state, u = np.array([0.0, 4.0, 0.0, 22.0]), np.zeros(2)
+    for k in range(50):
+        ego = EgoState(*state, acceleration=u[0], steering=u[1])
+        cmd = CommandKind.CHANGE_LEFT if state[1] > 2.0 else CommandKind.KEEP_LANE
+        res = sqp_planner.plan(_inp(ego, command=cmd, t=0.1 * k))
+        assert res.status is PlanStatus.OK, res.stats.reason
+        u = np.array([res.trajectory.acceleration[0], res.trajectory.steering[0]])
+        state = bicycle_step(state, u, 0.1, 5.0)
+    assert abs(state[1]) < 0.3  # lane 0 centre is y = 0 (left is -y)
+
+
+@pytest.mark.parametrize("gap_m, speed_mps", [(25.0, 5.0), (40.0, 15.0), (15.0, 22.0)])
+def test_plan_keeps_clear_of_car_ahead(sqp_planner, gap_m, speed_mps):
+    """Brake or pass, but never touch: the plan's boxes stay clear of the forecast boxes."""
+    sqp_planner.reset()
+    car = constant_velocity_obstacle(7, gap_m, 4.0, speed_mps)
+    res = sqp_planner.plan(_inp(obstacles=[car]))
+    assert res.status is PlanStatus.OK, res.stats.reason
+    tr = res.trajectory
+    for k in range(1, tr.t_s.size):
+        ox, oy = car.forecasts[0].positions[k - 1]
+        assert not boxes_overlap((tr.x[k], tr.y[k], tr.heading[k], 5.0, 2.0), (ox, oy, 0.0, 5.0, 2.0)), k
+
+
+def test_bounds_and_rates_respected(sqp_planner):
+    cfg, lim = sqp_planner.config, sqp_planner.config.limits
+    sqp_planner.reset()
+    res = sqp_planner.plan(_inp(EgoState(0.0, 6.5, 0.05, 30.0, acceleration=-5.0, steering=0.05), command=CommandKind.CHANGE_LEFT))
+    assert res.status is PlanStatus.OK, res.stats.reason
+    tr = res.trajectory
+    tol = 1e-3
+    assert np.all(tr.acceleration >= lim.accel_min_mps2 - 1e-9) and np.all(tr.acceleration <= lim.accel_max_mps2 + 1e-9)
+    assert np.all(np.abs(tr.steering) <= lim.steer_max_rad + 1e-9)
+    assert np.all(np.abs(np.diff(tr.acceleration[:-1])) <= lim.jerk_max_mps3 * cfg.dt_s + tol)
+    assert np.all(np.abs(np.diff(tr.steering[:-1])) <= lim.steer_rate_max_radps * cfg.dt_s + tol)
+    assert res.stats.max_violation <= 1e-3
+
+
+# -- bad inputs ----------------------------------------------------------------------------
+
+
+def test_nan_ego_gives_invalid_input_and_braking(sqp_planner):
+    res = sqp_planner.plan(_inp(EgoState(float("nan"), 4.0, 0.0, 20.0)))
+    assert res.status is PlanStatus.INVALID_INPUT
+    assert "ego" in res.stats.reason
+    _check_safe_trajectory(res.trajectory, sqp_planner.config)
+
+
+def test_empty_obstacles_is_fine(sqp_planner):
+    sqp_planner.reset()
+    res = sqp_planner.plan(_inp(obstacles=()))
+    assert res.status is PlanStatus.OK
+
+
+def test_overlapping_obstacle_is_invalid_input(sqp_planner):
+    res = sqp_planner.plan(_inp(obstacles=[constant_velocity_obstacle(42, 1.0, 4.5, 20.0)]))
+    assert res.status is PlanStatus.INVALID_INPUT
+    assert "obstacle 42 overlaps" in res.stats.reason
+    _check_safe_trajectory(res.trajectory, sqp_planner.config)
+
+
+def test_infeasible_command_keeps_lane(sqp_planner):
+    sqp_planner.reset()
+    inp = _inp(EgoState(0.0, 0.0, 0.0, 20.0), command=CommandKind.CHANGE_LEFT)  # lane 0: no lane on the left
+    assert not inp.command_feasible
+    res = sqp_planner.plan(inp)
+    assert res.status is PlanStatus.COMMAND_INFEASIBLE
+    assert "infeasible" in res.stats.reason
+    assert np.all(np.abs(res.trajectory.y) < 0.5)
+
+
+def test_nan_obstacle_dropped(sqp_planner):
+    sqp_planner.reset()
+    bad = dataclasses.replace(constant_velocity_obstacle(3, 30.0, 4.0, 20.0), vx=float("nan"))
+    res = sqp_planner.plan(_inp(obstacles=[bad]))
+    assert res.status is PlanStatus.OK
+    assert "non-finite obstacles dropped" in res.stats.reason
+
+
+# -- fallbacks -----------------------------------------------------------------------------
+
+
+def test_solver_failure_falls_back_shifted_then_brake():
+    planner = MpcPlanner(make_config(time_budget_ms=1e4))
+    ok = planner.plan(_inp(t=0.0))
+    assert ok.status is PlanStatus.OK
+    # Make every QP fail: OSQP stops after one ADMM iteration ("maximum iterations reached").
+    broken = make_config(osqp_max_iter=1, time_budget_ms=1e4)
+    planner_broken = MpcPlanner(broken)
+    planner_broken.state = planner.state
+    ego1 = EgoState(ok.trajectory.x[1], ok.trajectory.y[1], ok.trajectory.heading[1], ok.trajectory.speed[1])
+    res = planner_broken.plan(_inp(ego1, t=0.1))
+    assert res.status is PlanStatus.FALLBACK_SHIFTED
+    assert res.stats.fallback == "shifted" and "OSQP status" in res.stats.reason
+    planner_broken.reset()
+    res = planner_broken.plan(_inp(ego1, t=0.2))
+    assert res.status is PlanStatus.FALLBACK_BRAKE
+    _check_safe_trajectory(res.trajectory, broken)
+
+
+def test_time_budget_overrun_falls_back():
+    planner = MpcPlanner(make_config(time_budget_ms=1e-3))
+    res = planner.plan(_inp())
+    assert res.status is PlanStatus.FALLBACK_BRAKE
+    assert "time budget" in res.stats.reason
+
+
+# -- SQP vs IPOPT --------------------------------------------------------------------------
+
+
+def test_ipopt_and_sqp_agree(sqp_planner, ipopt_planner):
+    problems = record_sequence(12, seed=3, planner=sqp_planner)
+    sqp_planner.reset()
+    ipopt_planner.reset()
+    for inp in problems[::3]:
+        rs, ri = sqp_planner.plan(inp), ipopt_planner.plan(inp)
+        assert rs.status in SOLVED and ri.status in SOLVED
+        js, ji = sum(rs.stats.cost_terms.values()), sum(ri.stats.cost_terms.values())
+        assert abs(js - ji) <= 1e-2 * max(abs(ji), 1.0), (js, ji)
+        assert rs.stats.max_violation <= 1e-3
+
+
+# -- cost-set swap -------------------------------------------------------------------------
+
+
+def test_comfortable_set_gives_lower_jerk_than_assertive():
+    jerks = {}
+    for name in ("comfortable", "assertive"):
+        planner = MpcPlanner(make_config(MpcConfig.from_toml(CONFIGS / f"{name}.toml")))
+        seq = record_sequence(50, seed=1, planner=planner)
+        acc = np.array([p.ego.acceleration for p in seq])
+        jerks[name] = float(np.sqrt(np.mean((np.diff(acc) / 0.1) ** 2)))
+    assert jerks["comfortable"] < 0.5 * jerks["assertive"], jerks
+
+
+# -- properties ----------------------------------------------------------------------------
+
+obstacle_st = st.tuples(st.floats(-30.0, 80.0), st.integers(0, 2), st.floats(0.0, 30.0), st.floats(-1.0, 1.0))
+
+
+@settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    y=st.floats(-1.5, 9.5), heading=st.floats(-0.3, 0.3), speed=st.floats(0.0, 35.0),
+    accel=st.floats(-5.0, 5.0), steer=st.floats(-0.7, 0.7),
+    command=st.sampled_from([CommandKind.KEEP_LANE, CommandKind.CHANGE_LEFT, CommandKind.CHANGE_RIGHT]),
+    obstacles=st.lists(obstacle_st, max_size=5),
+)
+def test_random_inputs_give_status_finite_bounded_comfortable(sqp_planner, y, heading, speed, accel, steer, command, obstacles):
+    cfg, lim = sqp_planner.config, sqp_planner.config.limits
+    sqp_planner.reset()
+    ego = EgoState(0.0, y, heading, speed, acceleration=accel, steering=steer)
+    obs = [constant_velocity_obstacle(i, x, 4.0 * lane + dy, v) for i, (x, lane, v, dy) in enumerate(obstacles)]
+    res = sqp_planner.plan(_inp(ego, obs, command))
+    assert isinstance(res.status, PlanStatus)
+    tr = res.trajectory
+    _check_safe_trajectory(tr, cfg)
+    if res.status in SOLVED:
+        assert np.all(tr.acceleration >= lim.accel_min_mps2 - 1e-9) and np.all(tr.acceleration <= lim.accel_max_mps2 + 1e-9)
+        assert np.all(np.abs(tr.steering) <= lim.steer_max_rad + 1e-9)
+        assert res.stats.max_violation <= cfg.solver.max_violation
+    sm = TrajectorySmoother().smooth(tr, accel)
+    assert sm.status in (SmoothingStatus.OK, SmoothingStatus.LIMITED)
+    _assert_comfortable(sm.trajectory)
+
+
+def _assert_comfortable(tr):
+    a = tr.acceleration
+    assert np.all(a >= -4.05) and np.all(a <= 2.40)
+    assert np.all(np.abs(np.diff(a)) / tr.dt_s <= 4.13)
+    assert np.all(tr.speed >= 0.0)
+    assert tr.is_finite()
