@@ -72,6 +72,7 @@ class PlannerAgent:
         config: StackConfig,
         privileged: bool,
         smoother: TrajectorySmoother | None = None,
+        steer_from_plan: bool = False,
     ) -> None:
         self.name = name
         self.planner = planner
@@ -79,6 +80,7 @@ class PlannerAgent:
         self.privileged = privileged
         self.needs_sensors = False
         self.smoother = smoother
+        self.steer_from_plan = steer_from_plan
         self.controller = TrajectoryController(config.controller)
         self._last_control = (0.0, 0.0)
 
@@ -102,7 +104,12 @@ class PlannerAgent:
         traj, smooth_events = smooth_plan(self.smoother, result, self._last_control[0])
         if self.smoother is not None:
             latency["smoothing"] = 1e3 * (time.perf_counter() - t2)
-        accel, steer = self.controller.control(pin.ego, traj)
+        # Smoothed plans start at the current acceleration: track them by interval (see control()).
+        accel, steer = self.controller.control(pin.ego, traj, interval_feedforward=self.smoother is not None)
+        if self.steer_from_plan and np.isfinite(traj.steering[0]):
+            # The planner's rollout already tracks its lane path with the exact vehicle model:
+            # its first steering is the command (pure pursuit on the plan would cut corners).
+            steer = float(np.clip(traj.steering[0], -np.pi / 4, np.pi / 4))
         self._last_control = (accel, steer)
         events = smooth_events + (() if pin.command_feasible else ("command_infeasible",))
         if result.status != PlanStatus.OK:
@@ -138,7 +145,7 @@ def validate_stack_name(name: str) -> None:
 def build_stack(name: str, config: StackConfig):
     """The Agent for a stack name."""
     if name == "idm":
-        return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True)
+        return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True, steer_from_plan=True)
     if name == "mpc-gt":
         from planner.mpc import MpcPlanner
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.control import pure_pursuit_steering
+from planner.path_tracking import path_tracking_steering
 from planner.types import (
     EgoState,
     LanePath,
@@ -44,8 +44,8 @@ class IdmConfig:
     lateral_accel_max_mps2: float = 2.5  # caps speed in curves
     horizon_s: float = 3.0
     dt_s: float = 0.1
-    lookahead_time_s: float = 1.5
-    min_lookahead_m: float = 4.0
+    lateral_gain: float = 0.6  # Stanley-style lateral feedback of the path tracking [1/s]
+    steer_max_rad: float = 0.6  # keeps lane changes and corrections gentle [rad]
     conflict_radius_m: float = 3.2
 
     def __post_init__(self) -> None:
@@ -188,9 +188,8 @@ class IdmPlanner:
                 a = min(a, self._idm_accel(v, v0, max(stop_s_along - travelled, 0.1), 0.0))
             a = float(np.clip(a, -c.brake_max_mps2, c.accel_max_mps2))
             a = max(a, -v / c.dt_s)
-            lookahead = max(c.min_lookahead_m, c.lookahead_time_s * v)
-            tgt, _ = target.sample(np.array([s + lookahead]))
-            delta = float(np.clip(pure_pursuit_steering(x, y, h, tgt[0]), -np.pi / 4, np.pi / 4))
+            delta = path_tracking_steering(target.points, target.headings, target.s, x, y, h, v, lateral_gain=c.lateral_gain)
+            delta = float(np.clip(delta, -c.steer_max_rad, c.steer_max_rad))
             beta = np.arctan(0.5 * np.tan(delta))
             x += v * np.cos(h + beta) * c.dt_s
             y += v * np.sin(h + beta) * c.dt_s

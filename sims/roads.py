@@ -121,6 +121,11 @@ class RoadMap:
             k = route.index(current)
             return current, route[k + 1:]
         a, b, i = current
+        for k, lane in enumerate(route):
+            # At a junction the closest lane can be a sibling branch (e.g. straight on while the
+            # route turns right): follow the route's branch from the same node.
+            if lane[0] == a and lane[1] != b and self.group_size(lane) > 0 and not any(r[:2] == (a, b) for r in route):
+                return lane, route[k + 1:]
         target_id = None
         for lane in route:
             if (lane[0], lane[1]) == (a, b):
