@@ -52,19 +52,45 @@ def pure_pursuit_steering(x: float, y: float, heading: float, target_xy: np.ndar
     return steering_for_curvature(curvature)
 
 
+MAX_CUT_M = 0.3  # largest corner cut pure pursuit may make on a curve [m]
+MIN_CAPPED_LOOKAHEAD_M = 2.5
+
+
+def curvature_capped_lookahead(lookahead_m: float, headings: np.ndarray, arc_m: np.ndarray) -> float:
+    """Shorten the lookahead on curves: pure pursuit cuts a curve of radius R by about
+    L^2 / (8 R), so L <= sqrt(8 R MAX_CUT_M) keeps the ego within MAX_CUT_M of the path."""
+    if arc_m[-1] < 1e-3 or headings.size < 3:
+        return lookahead_m
+    window = arc_m <= lookahead_m + 1e-9
+    if window.sum() < 2:
+        return lookahead_m
+    h = np.unwrap(headings[window])
+    span = max(arc_m[window][-1] - arc_m[window][0], 1e-3)
+    kappa = float(np.max(np.abs(np.diff(h)) / np.maximum(np.diff(arc_m[window]), 1e-3))) if h.size > 1 else abs(h[-1] - h[0]) / span
+    if kappa < 1e-4:
+        return lookahead_m
+    return float(np.clip(np.sqrt(8.0 * MAX_CUT_M / kappa), MIN_CAPPED_LOOKAHEAD_M, lookahead_m))
+
+
 class TrajectoryController:
     """Tracks a Trajectory: `control(ego, trajectory) -> (acceleration [m/s^2], steering [rad])`."""
 
     def __init__(self, config: ControllerConfig | None = None) -> None:
         self.config = config or ControllerConfig()
 
-    def control(self, ego: EgoState, trajectory: Trajectory) -> tuple[float, float]:
+    def control(self, ego: EgoState, trajectory: Trajectory, interval_feedforward: bool = False) -> tuple[float, float]:
+        """interval_feedforward: feed forward the plan's mean acceleration over its first
+        interval, (v(dt) - v(0)) / dt, and correct the speed error at t = 0. Use it for plans
+        that start at the vehicle's current acceleration (ruckig-smoothed plans do): there the
+        default form (first-sample acceleration + speed error one step ahead) feeds the last
+        command back with gain 1 + speed_gain * dt > 1, and the acceleration runs away
+        exponentially (measured: 0.4 -> 2.6 m/s^2 in 2 s with a plan asking for less)."""
         cfg = self.config
         pts = np.stack([trajectory.x, trajectory.y], axis=1)
         # Target: the first trajectory point beyond the lookahead distance along the path.
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         arc = np.concatenate([[0.0], np.cumsum(seg)])
-        lookahead = max(cfg.min_lookahead_m, cfg.lookahead_time_s * max(ego.speed, 0.0))
+        lookahead = curvature_capped_lookahead(max(cfg.min_lookahead_m, cfg.lookahead_time_s * max(ego.speed, 0.0)), trajectory.heading, arc)
         if arc[-1] < 1e-3:
             steer = 0.0
         else:
@@ -78,8 +104,12 @@ class TrajectoryController:
         dt = trajectory.dt_s
         # Feed-forward the planned acceleration of the next interval, correct the speed error one step ahead.
         v_ref = float(np.interp(dt, trajectory.t_s, trajectory.speed))
-        a_ff = float(trajectory.acceleration[0])
-        accel = a_ff + cfg.speed_gain * (v_ref - ego.speed)
+        if interval_feedforward:
+            a_ff = (v_ref - float(trajectory.speed[0])) / dt
+            accel = a_ff + cfg.speed_gain * (float(trajectory.speed[0]) - ego.speed)
+        else:
+            a_ff = float(trajectory.acceleration[0])
+            accel = a_ff + cfg.speed_gain * (v_ref - ego.speed)
         accel = float(np.clip(accel, -cfg.accel_max_mps2, cfg.accel_max_mps2))
         steer = float(np.clip(steer, -cfg.steer_max_rad, cfg.steer_max_rad))
         return accel, steer
