@@ -1,0 +1,106 @@
+"""Open-loop evaluation (`egoflow open-loop`): run the per-frame perception over held-out episodes
+of a recorded dataset exactly as at run time (FlowADPerception, cached history, executed poses
+only) and compute the detection and motion parts of metrics.json (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from perception.dataset import ClipDataset, read_manifest, split_episodes
+from perception.inference import FlowADPerception
+from perception.metrics import FrameDetections, detection_metrics, motion_metrics
+from perception.model import FlowADModel, load_checkpoint
+
+
+def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float = 0.05,
+                        max_frames_per_episode: int | None = None, progress: bool = True) -> list[FrameDetections]:
+    """Predictions and ground truth for every frame of the episodes (in order, history cached)."""
+    perc = FlowADPerception(model, score_threshold=score_threshold)
+    ds = ClipDataset(episodes, 1)
+    frames: list[FrameDetections] = []
+    total = sum(min(e.frames, max_frames_per_episode or e.frames) for e in episodes)
+    bar = tqdm(total=total, desc="open-loop", disable=not progress, dynamic_ncols=True)
+    for ei, ep in enumerate(episodes):
+        perc.reset()
+        poses: list[np.ndarray] = []
+        n = min(ep.frames, max_frames_per_episode or ep.frames)
+        for f in range(n):
+            a = ds.frame_arrays(ei, f)
+            poses.append(np.asarray(a["ego_pose"], dtype=np.float64)[:3])
+            hist = [poses[0]] * max(0, 3 - len(poses)) + poses[-3:]
+            det = perc.step(a["images"], a["intrinsics"], a["extrinsics"], hist, float(a["timestamp"]))
+            mask = a["box_mask"].astype(bool)
+            frames.append(FrameDetections(
+                pred_boxes=det.boxes[:, :9].astype(np.float64), pred_scores=det.boxes[:, 9].astype(np.float64),
+                gt_boxes=a["boxes"][mask, :9].astype(np.float64), pred_traj=det.trajectories.astype(np.float64),
+                gt_future=a["agent_future"][mask].astype(np.float64),
+                gt_future_mask=a["agent_future_mask"][mask].astype(bool)))
+            bar.update(1)
+    bar.close()
+    return frames
+
+
+def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", seed: int = 0,
+             max_range_m: float = 50.0, score_threshold: float = 0.05, max_frames_per_episode: int | None = None,
+             progress: bool = True) -> dict[str, Any]:
+    """{"detection": {mAP, NDS, mATE, mASE, mAOE, mAVE, ...}, "motion": {minADE, minFDE, MR, ...}, "eval": {...}}.
+
+    split: "val" (the episodes `train` held out with this seed and the model's val_fraction) or "all".
+    """
+    _, episodes = read_manifest(data_dir)
+    if split == "val":
+        _, episodes = split_episodes(episodes, model.config.train.val_fraction, seed)
+    elif split != "all":
+        raise ValueError(f"split must be 'val' or 'all', got {split!r}")
+    if not episodes:
+        raise ValueError(f"{data_dir}: no episodes in split {split!r}")
+    torch.manual_seed(seed)
+    frames = collect_predictions(model, episodes, score_threshold=score_threshold,
+                                 max_frames_per_episode=max_frames_per_episode, progress=progress)
+    det = detection_metrics(frames, max_range_m)
+    mot = motion_metrics(frames, max_range_m)
+    return {"detection": det, "motion": mot,
+            "eval": {"split": split, "episodes": [e.name for e in episodes], "frames": len(frames),
+                     "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed}}
+
+
+def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, out_dir: str | Path | None = None, *,
+                        threads: int = 2, **kwargs: Any) -> dict[str, Any]:
+    """Load a checkpoint, evaluate, and (with out_dir) write OUT/metrics.json."""
+    torch.set_num_threads(threads)
+    model, _ = load_checkpoint(checkpoint)
+    result = evaluate(model, data_dir, **kwargs)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / "metrics.json"
+        existing = json.loads(path.read_text()) if path.is_file() else {}
+        existing.update(result)
+        path.write_text(json.dumps(existing, indent=2))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Open-loop detection and motion metrics")
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--split", default="val", choices=["val", "all"])
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    res = evaluate_checkpoint(args.checkpoint, args.data, args.out, split=args.split, seed=args.seed)
+    print(json.dumps({"detection": {k: res["detection"][k] for k in ("mAP", "NDS", "mATE", "mAVE")},
+                      "motion": res["motion"]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

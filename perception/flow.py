@@ -1,0 +1,150 @@
+"""Spatial and temporal flow prediction, their Gaussian latent losses, and flow fusion (paper 3.2).
+
+Units are summarised as row tokens (B, 2, Kh, R, C) (see `partition.unit_row_tokens`).
+
+* Spatial: for unit j of each half, q_hat_j = GRU(hidden = q_j, input = f_{j-1});
+  f_hat_j = CrossAttention(q = f_{j-1}, kv = q_hat_j). The first unit of each half uses the first
+  unit of the previous frame as its predecessor. Teacher-forced, so all j run in parallel.
+* Temporal: Q_hat_t = GRU(hidden = Q_t, input = F_{t-1}); F_hat_t = CrossAttention(q = F_{t-1},
+  kv = Q_hat_t) over all units of the frame; the last step's F_hat_T is the temporal feature.
+* The transition state (GRU output) stays separate from the observation feature (decoupled).
+* Losses: predicted and observed tokens go through MLP latent heads to Gaussians
+  (mu, sigma = 2 sigmoid(x / 2) + 0.1); loss = Dreamer-balanced KL with q = observed (posterior)
+  and p = predicted (prior): alpha KL(sg(q) || p) + (1 - alpha) KL(q || sg(p)).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from perception.partition import MultiHeadAttention
+
+
+def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu_q, sigma_q^2) || N(mu_p, sigma_p^2)) per element (diagonal Gaussians) [nats]."""
+    return (torch.log(sigma_p / sigma_q) + (sigma_q**2 + (mu_q - mu_p) ** 2) / (2 * sigma_p**2) - 0.5)
+
+
+def balanced_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor,
+                alpha: float) -> torch.Tensor:
+    """Dreamer KL balancing: alpha KL(sg(q) || p) + (1 - alpha) KL(q || sg(p)), summed over the
+    last (latent) dimension and averaged over the rest. No free nats. The value equals KL(q || p);
+    only the gradients are split between the two sides."""
+    lhs = gaussian_kl(mu_q.detach(), sigma_q.detach(), mu_p, sigma_p).sum(-1).mean()
+    rhs = gaussian_kl(mu_q, sigma_q, mu_p.detach(), sigma_p.detach()).sum(-1).mean()
+    return alpha * lhs + (1 - alpha) * rhs
+
+
+class LatentHead(nn.Module):
+    """MLP from tokens (..., C) to a diagonal Gaussian (mu, sigma), sigma = 2 sigmoid(x/2) + 0.1."""
+
+    def __init__(self, dim: int, latent_dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, dim), nn.ELU(), nn.Linear(dim, 2 * latent_dim))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, s = self.net(x).chunk(2, dim=-1)
+        return mu, 2 * torch.sigmoid(s / 2) + 0.1
+
+
+class _CrossAttention(nn.Module):
+    """Pre-norm multi-head cross-attention with a residual on the query."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.attn = MultiHeadAttention(dim, num_heads)
+
+    def forward(self, q: torch.Tensor, kv: torch.Tensor, q_pos: torch.Tensor | None = None,
+                k_pos: torch.Tensor | None = None) -> torch.Tensor:
+        qn, kvn = self.norm_q(q), self.norm_kv(kv)
+        qq = qn if q_pos is None else qn + q_pos
+        kk = kvn if k_pos is None else kvn + k_pos
+        return q + self.attn(qq, kk, kvn)
+
+
+class SpatialFlow(nn.Module):
+    """Spatial flow prediction for all flow levels at once (levels are batched: queries and a level
+    embedding are per level, the GRU / attention weights are shared, which keeps the CPU cost of
+    four levels close to one). Queries Q_spat: (L, 2, Kh, C) plus a row embedding (R, C)."""
+
+    def __init__(self, *, dim: int, num_levels: int, units_per_half: int, rows: int, num_heads: int,
+                 latent_dim: int) -> None:
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(num_levels, 2, units_per_half, 1, dim) * 0.02)
+        self.row_embed = nn.Parameter(torch.randn(rows, dim) * 0.02)
+        self.gru = nn.GRUCell(dim, dim)
+        self.cross = _CrossAttention(dim, num_heads)
+        self.latent_pred = LatentHead(dim, latent_dim)
+        self.latent_obs = LatentHead(dim, latent_dim)
+
+    def forward(self, tokens: torch.Tensor, prev_first: torch.Tensor) -> torch.Tensor:
+        """tokens (B, L, 2, Kh, R, C) observed units of this frame; prev_first (B, L, 2, R, C) the
+        first unit of each half in the previous frame. Returns predicted units (B, L, 2, Kh, R, C)."""
+        B, L, two, Kh, R, C = tokens.shape
+        prev = torch.cat([prev_first[:, :, :, None], tokens[:, :, :, :-1]], dim=3)  # f_{j-1}
+        hidden = (self.queries + self.row_embed).expand(B, L, two, Kh, R, C)
+        q_hat = self.gru(prev.reshape(-1, C), hidden.reshape(-1, C)).reshape(-1, R, C)  # transition state
+        f_hat = self.cross(prev.reshape(-1, R, C), q_hat)
+        return f_hat.reshape(B, L, two, Kh, R, C)
+
+    def loss(self, predicted: torch.Tensor, observed: torch.Tensor, alpha: float) -> torch.Tensor:
+        mu_p, s_p = self.latent_pred(predicted)
+        mu_q, s_q = self.latent_obs(observed)
+        return balanced_kl(mu_q, s_q, mu_p, s_p, alpha)
+
+
+class TemporalFlow(nn.Module):
+    """Temporal flow prediction for all flow levels at once (batched as in `SpatialFlow`).
+    Queries Q_tem^t: (L, T, U, C) plus a row embedding and unit position embeddings."""
+
+    def __init__(self, *, dim: int, num_levels: int, num_units: int, rows: int, num_frames: int, num_heads: int,
+                 latent_dim: int) -> None:
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(num_levels, max(num_frames, 2), num_units, 1, dim) * 0.02)
+        self.row_embed = nn.Parameter(torch.randn(rows, dim) * 0.02)
+        self.unit_pos = nn.Parameter(torch.randn(num_levels, 1, num_units * rows, dim) * 0.02)
+        self.gru = nn.GRUCell(dim, dim)
+        self.cross = _CrossAttention(dim, num_heads)
+        self.latent_pred = LatentHead(dim, latent_dim)
+        self.latent_obs = LatentHead(dim, latent_dim)
+
+    def step(self, prev_tokens: torch.Tensor, t: int) -> torch.Tensor:
+        """Predict frame t's units from frame t-1's: prev_tokens (B, L, U, R, C) -> (B, L, U, R, C)."""
+        B, L, U, R, C = prev_tokens.shape
+        t = min(t, self.queries.shape[1] - 1)
+        hidden = (self.queries[:, t] + self.row_embed).expand(B, L, U, R, C)
+        q_hat = self.gru(prev_tokens.reshape(-1, C), hidden.reshape(-1, C)).reshape(B * L, U * R, C)
+        pos = self.unit_pos.transpose(0, 1).expand(B, L, U * R, C).reshape(B * L, U * R, C)
+        out = self.cross(prev_tokens.reshape(B * L, U * R, C), q_hat, pos, pos)
+        return out.reshape(B, L, U, R, C)
+
+    def loss(self, predicted: torch.Tensor, observed: torch.Tensor, alpha: float) -> torch.Tensor:
+        mu_p, s_p = self.latent_pred(predicted)
+        mu_q, s_q = self.latent_obs(observed)
+        return balanced_kl(mu_q, s_q, mu_p, s_p, alpha)
+
+
+class TokenFusion(nn.Module):
+    """Fuse the spatial and temporal predictions of each unit into one correction of its
+    observed features: delta = Linear(concat(f_spat, f_tem)) per row token, broadcast over the
+    unit's columns and added to the observed map (F_fuse = F_obs + delta).
+
+    The public code concatenates the broadcast maps with the observed map and applies a 3x3
+    convolution; since the predictions are constant across a unit's columns, a per-token linear
+    map is the same 1x1 operation at a fraction of the cost (a dense 3x3 over 3C channels at
+    stride 4 alone would exceed this model's whole latency budget). Zero-initialised, so the
+    fused feature starts as the observed one.
+    """
+
+    def __init__(self, dim: int, num_inputs: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim * num_inputs)
+        self.proj = nn.Linear(dim * num_inputs, dim)
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, tokens: list[torch.Tensor]) -> torch.Tensor:
+        return self.proj(self.norm(torch.cat(tokens, dim=-1)))

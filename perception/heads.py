@@ -1,0 +1,274 @@
+"""Sparse query detection head (SparseBEV / Sparse4D style) with object-level flow enhancement,
+the K-mode motion head, and their losses (Hungarian matching, focal + L1, winner-takes-all).
+
+Box code (10): x, y, z [m], log l, log w, log h [log m], sin yaw, cos yaw, vx, vy [m/s], all in
+the ego frame of the current frame (x forward, y right, z up; yaw from +x toward +y).
+Decoded boxes (10): x, y, z, l, w, h, yaw, vx, vy, score.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+from torch import nn
+
+from perception.partition import MultiHeadAttention
+
+
+# Fixed keypoints in box units (x along length, y along width, z along height, each in [-0.5, 0.5]).
+_FIXED_POINTS = ((0, 0, 0), (0.5, 0, 0), (-0.5, 0, 0), (0, 0.5, 0), (0, -0.5, 0))
+NUM_LEVELS = 4
+
+
+def encode_boxes(boxes: torch.Tensor) -> torch.Tensor:
+    """(..., >=9) [x, y, z, l, w, h, yaw, vx, vy, ...] -> (..., 10) box code."""
+    size = boxes[..., 3:6].clamp_min(1e-3).log()
+    yaw = boxes[..., 6:7]
+    return torch.cat([boxes[..., :3], size, yaw.sin(), yaw.cos(), boxes[..., 7:9]], dim=-1)
+
+
+def decode_boxes(code: torch.Tensor) -> torch.Tensor:
+    """(..., 10) box code -> (..., 9) [x, y, z, l, w, h, yaw, vx, vy]."""
+    yaw = torch.atan2(code[..., 6], code[..., 7])[..., None]
+    return torch.cat([code[..., :3], code[..., 3:6].exp(), yaw, code[..., 8:10]], dim=-1)
+
+
+class ObjectFlowEnhancement(nn.Module):
+    """Object queries cross-attend to the flow units covering their projected sampling points.
+
+    Units: tokens (B, L U, C); col_units: per level (B, N w_l) unit id per ring column (-1 none).
+    A query with no covered unit is left unchanged.
+    """
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.h = num_heads
+        self.norm = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, query: torch.Tensor, tokens: torch.Tensor, covered: torch.Tensor) -> torch.Tensor:
+        B, M, C = query.shape
+        S = tokens.shape[1]
+        d = C // self.h
+        q = self.q(self.norm(query)).reshape(B, M, self.h, d).transpose(1, 2)  # (B, h, M, d)
+        k, v = self.kv(tokens).reshape(B, S, 2, self.h, d).permute(2, 0, 3, 1, 4)  # (B, h, S, d) each
+        logits = q @ k.transpose(-1, -2) / math.sqrt(d)  # (B, h, M, S)
+        mask = covered[:, None]  # (B, 1, M, S)
+        logits = logits.masked_fill(~mask, float("-inf"))
+        any_cov = covered.any(-1)[:, None, :, None]  # (B, 1, M, 1)
+        attn = torch.softmax(torch.where(any_cov, logits, torch.zeros_like(logits)), dim=-1)
+        out = (attn @ v).transpose(1, 2).reshape(B, M, C)
+        out = torch.where(any_cov[:, 0], out, torch.zeros_like(out))
+        return query + self.out(out)
+
+
+def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, col_units: dict[int, torch.Tensor], *,
+                  image_width: int, num_cameras: int, num_units: int, num_queries: int) -> torch.Tensor:
+    """Which flow units cover a query's projected points: (B, M, L U) bool over the flow levels.
+
+    uv (B, M P, 2) [pixels] in camera cam (B, M P), valid (B, M P); col_units[level] (B, N w_l).
+    """
+    B, MP, _ = uv.shape
+    masks = []
+    for _, cu in sorted(col_units.items()):
+        w = cu.shape[1] // num_cameras
+        col = torch.floor(uv[..., 0] * w / image_width).long().clamp(0, w - 1) + cam * w  # ring column
+        unit = torch.gather(cu, 1, col)  # (B, M P)
+        unit = torch.where(valid & (unit >= 0), unit, torch.full_like(unit, num_units))
+        hit = torch.zeros(B, num_queries, num_units + 1)
+        hit.scatter_add_(2, unit.reshape(B, num_queries, -1), torch.ones(B, num_queries, MP // num_queries))
+        masks.append(hit[..., :num_units] > 0)
+    return torch.cat(masks, dim=-1)
+
+
+class DecoderLayer(nn.Module):
+    """One refinement layer: self-attention, keypoint sampling over frames/levels/cameras,
+    optional object flow enhancement, FFN, and box/score regression."""
+
+    def __init__(self, *, dim: int, num_heads: int, num_frames: int, num_learned_points: int,
+                 enhancement: bool) -> None:
+        super().__init__()
+        self.T, self.Pl = num_frames, num_learned_points
+        self.P = len(_FIXED_POINTS) + num_learned_points
+        self.norm1 = nn.LayerNorm(dim)
+        self.self_attn = MultiHeadAttention(dim, num_heads)
+        self.offsets = nn.Linear(dim, 3 * num_learned_points)
+        nn.init.zeros_(self.offsets.weight)
+        nn.init.uniform_(self.offsets.bias, -0.5, 0.5)
+        self.weights = nn.Linear(dim, num_frames * self.P * NUM_LEVELS)
+        self.sample_proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.enhance = ObjectFlowEnhancement(dim, num_heads) if enhancement else None
+        self.ffn = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim))
+        self.cls = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
+        nn.init.constant_(self.cls[1].bias, -math.log((1 - 0.01) / 0.01))
+        self.reg = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 10))
+        nn.init.zeros_(self.reg[2].weight)
+        nn.init.zeros_(self.reg[2].bias)
+
+    def keypoints(self, query: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+        """Keypoints (B, M, P, 3) in the current ego frame [m] from box codes (B, M, 10)."""
+        B, M, _ = query.shape
+        fixed = torch.tensor(_FIXED_POINTS, dtype=query.dtype).expand(B, M, -1, -1)
+        learned = torch.tanh(self.offsets(query)).reshape(B, M, self.Pl, 3) * 0.6
+        unit = torch.cat([fixed, learned], dim=2)  # (B, M, P, 3) in box units
+        size = box[..., 3:6].exp()[:, :, None, :]
+        local = unit * size
+        s, c = box[..., 6:7], box[..., 7:8]
+        norm = torch.sqrt(s**2 + c**2).clamp_min(1e-6)
+        s, c = s / norm, c / norm
+        x = c * local[..., 0] - s * local[..., 1] + box[..., 0:1]
+        y = s * local[..., 0] + c * local[..., 1] + box[..., 1:2]
+        z = local[..., 2] + box[..., 2:3]
+        return torch.stack([x, y, z], dim=-1)
+
+    def forward(self, query: torch.Tensor, pos: torch.Tensor, box: torch.Tensor, ctx: dict
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        B, M, C = query.shape
+        T, P = self.T, self.P
+        qn = self.norm1(query) + pos
+        query = query + self.self_attn(qn, qn, self.norm1(query))
+
+        pts = self.keypoints(query, box)  # (B, M, P, 3)
+        H_img, W_img = ctx["image_size"]
+        vel = box[..., 8:10]
+        # Keypoints at each frame: objects moved back by v * dt, then into that frame's ego frame.
+        xy = pts[:, None, ..., :2] - vel[:, None, :, None, :] * ctx["dt"][:, :, None, None, None]  # (B, T, M, P, 2)
+        xy = torch.einsum("btij,btmpj->btmpi", ctx["rel_A"], xy) + ctx["rel_b"][:, :, None, None, :]
+        z = pts[:, None, ..., 2:].expand(B, T, M, P, 1)
+        ph = torch.cat([xy, z, torch.ones_like(z)], dim=-1).reshape(B, T, 1, M * P, 4)
+        proj = ph @ ctx["proj"].transpose(-1, -2)  # (B, T, N, M P, 3) with proj (B, T, N, 3, 4)
+        depth = proj[..., 2]
+        uv = proj[..., :2] / depth.clamp_min(0.1)[..., None]
+        valid = (depth > 0.1) & (uv[..., 0] >= 0) & (uv[..., 0] < W_img) & (uv[..., 1] >= 0) & (uv[..., 1] < H_img)
+        N = uv.shape[2]
+        # One camera per point: the valid view where the point is most central (overlaps are a
+        # few columns wide); sampling all six views would cost 6x and most of them are empty.
+        centrality = 1.0 - (uv[..., 0] / W_img * 2 - 1).abs()
+        score = torch.where(valid, centrality, torch.full_like(centrality, -1.0))
+        best, cam = score.max(dim=2)  # (B, T, M P)
+        any_valid = best >= 0
+        uv_sel = torch.gather(uv, 2, cam[:, :, None, :, None].expand(B, T, 1, M * P, 2)).squeeze(2)
+        w = torch.softmax(self.weights(query).reshape(B, M, T * P * NUM_LEVELS), -1).reshape(B, M, T, P, NUM_LEVELS)
+        w = w.transpose(1, 2) * any_valid.reshape(B, T, M, P, 1).to(w.dtype)  # (B, T, M, P, L)
+        agg = sample_features(ctx["flat_all"], ctx["offsets"], ctx["level_hw_t"], uv_sel.reshape(B, T, M, P, 2),
+                              cam.reshape(B, T, M, P), w, num_cameras=N, image_size=(H_img, W_img))
+        query = query + self.sample_proj(self.norm2(agg))
+
+        if self.enhance is not None and ctx.get("flow_tokens") is not None:
+            covered = covered_units(uv_sel[:, -1], cam[:, -1], any_valid[:, -1], ctx["col_units"], image_width=W_img,
+                                    num_cameras=N, num_units=ctx["num_units"], num_queries=M)
+            query = self.enhance(query, ctx["flow_tokens"], covered)
+
+        query = query + self.ffn(query)
+        logit = self.cls(query).squeeze(-1)
+        new_box = box.detach() + self.reg(query)
+        return query, logit, new_box
+
+
+def sample_features(flat_all: torch.Tensor, offsets: torch.Tensor, level_hw: torch.Tensor, uv: torch.Tensor,
+                    cam: torch.Tensor, weights: torch.Tensor, *, num_cameras: int, image_size: tuple[int, int]
+                    ) -> torch.Tensor:
+    """Weighted bilinear sampling of every frame and level at one camera per point, as one gather
+    and one batched matrix product (align_corners=False, border padding).
+
+    flat_all: (R, C) channels-last rows of all frames and levels, frame t / level l starting at
+    row offsets[t, l] and laid out (B, N, h, w); level_hw (L, 2) long; uv (B, T, M, P, 2)
+    [pixels]; cam (B, T, M, P); weights (B, T, M, P, L). Returns sum over frames, points, levels
+    of weight * feature: (B, M, C).
+    """
+    B, T, M, P, _ = uv.shape
+    L = level_hw.shape[0]
+    H_img, W_img = image_size
+    hl = level_hw[:, 0].view(1, 1, 1, 1, L)
+    wl = level_hw[:, 1].view(1, 1, 1, 1, L)
+    x = uv[..., 0:1] * (wl / W_img) - 0.5  # (B, T, M, P, L)
+    y = uv[..., 1:2] * (hl / H_img) - 0.5
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    x0, y0 = x0.long(), y0.long()
+    bidx = torch.arange(B).view(B, 1, 1, 1, 1)
+    base = offsets.view(1, T, 1, 1, L) + (bidx * num_cameras + cam[..., None]) * (hl * wl)
+    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], dim=-1)  # (B, T, M, P, L, 4)
+    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], dim=-1)
+    xs = torch.minimum(xs.clamp_min(0), wl[..., None] - 1)
+    ys = torch.minimum(ys.clamp_min(0), hl[..., None] - 1)
+    wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1) * weights[..., None]
+    idx = base[..., None] + ys * wl[..., None] + xs  # (B, T, M, P, L, 4)
+    idx = idx.permute(0, 2, 1, 3, 4, 5).reshape(-1)  # (B, M, T, P, L, 4) order
+    vals = flat_all.index_select(0, idx).reshape(B * M, T * P * L * 4, -1)
+    wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(B * M, 1, T * P * L * 4)
+    return torch.bmm(wts, vals).reshape(B, M, -1)
+
+
+def relative_transforms(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Maps from the current ego frame (last pose) to each frame's ego frame: p_t = A_t p + b_t.
+
+    poses (B, T, 3) world (x, y, heading). Returns A (B, T, 2, 2), b (B, T, 2).
+    """
+    cur = poses[:, -1:]
+    dth = cur[..., 2] - poses[..., 2]  # rotation current -> frame t
+    c, s = torch.cos(dth), torch.sin(dth)
+    A = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+    d = cur[..., :2] - poses[..., :2]
+    ct, st = torch.cos(poses[..., 2]), torch.sin(poses[..., 2])
+    b = torch.stack([ct * d[..., 0] + st * d[..., 1], -st * d[..., 0] + ct * d[..., 1]], -1)
+    return A, b
+
+
+class MotionHead(nn.Module):
+    """K modes x S steps of future positions per query, as a constant-velocity prior plus learned
+    residuals [m], and mode logits. Returns trajectories relative to the box centre (B, M, K, S, 2)."""
+
+    def __init__(self, *, dim: int, modes: int, steps: int, dt_s: float = 0.1) -> None:
+        super().__init__()
+        self.K, self.S = modes, steps
+        self.net = nn.Sequential(nn.LayerNorm(dim + 2), nn.Linear(dim + 2, 2 * dim), nn.ReLU(),
+                                 nn.Linear(2 * dim, modes * steps * 2 + modes))
+        self.register_buffer("t", torch.arange(1, steps + 1, dtype=torch.float32) * dt_s, persistent=False)
+
+    def forward(self, query: torch.Tensor, box: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, M, _ = query.shape
+        vel = box[..., 8:10].detach()
+        out = self.net(torch.cat([query, vel / 10.0], dim=-1))
+        res = out[..., : self.K * self.S * 2].reshape(B, M, self.K, self.S, 2)
+        logits = out[..., self.K * self.S * 2:]
+        prior = vel[:, :, None, None, :] * self.t[None, None, None, :, None]
+        traj = prior + torch.cumsum(res, dim=3)
+        return traj, logits
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """Sigmoid focal loss summed over elements."""
+    p = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    pt = p * target + (1 - p) * (1 - target)
+    a = alpha * target + (1 - alpha) * (1 - target)
+    return (a * (1 - pt) ** gamma * ce).sum()
+
+
+def hungarian_match(logits: torch.Tensor, boxes: torch.Tensor, gt_codes: torch.Tensor, *, cls_weight: float,
+                    box_weight: float, code_weights: torch.Tensor, alpha: float, gamma: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Match one sample's M predictions to G targets. logits (M,), boxes (M, 10), gt (G, 10).
+
+    Cost = cls_weight * focal cost (DETR) + box_weight * weighted L1 over the box code.
+    Returns (pred_idx, gt_idx) arrays.
+    """
+    if gt_codes.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    with torch.no_grad():
+        p = torch.sigmoid(logits)[:, None]
+        pos = alpha * (1 - p) ** gamma * (-(p + 1e-8).log())
+        neg = (1 - alpha) * p**gamma * (-(1 - p + 1e-8).log())
+        cost = cls_weight * (pos - neg) + box_weight * torch.cdist(boxes * code_weights, gt_codes * code_weights, p=1)
+    r, c = linear_sum_assignment(cost.numpy())
+    return r.astype(np.int64), c.astype(np.int64)

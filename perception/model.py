@@ -1,0 +1,417 @@
+"""The FlowAD perception model: backbone + FPN, ego-guided partition, spatial/temporal flow
+prediction and fusion, sparse detection head with object-level enhancement, motion head.
+
+The model is split so each frame runs the backbone once:
+  `encode_frame(...) -> FrameState` (per-frame: FPN maps, partition, aggregated flow units),
+  `decode(frames) -> dict` (flow prediction over the T cached frames, fusion, heads).
+`forward(batch)` does both for a training clip. Every FlowAD module is a `FlowConfig` switch;
+all off gives the plain sparse-query baseline that reads raw FPN features.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from perception.backbone import Backbone
+from perception.config import ConfigError, PerceptionConfig, config_from_dict
+from perception.flow import SpatialFlow, TemporalFlow, TokenFusion
+from perception.geometry import partition_start_column, scaled_unit_sizes, unit_size_scales
+from perception.heads import (NUM_LEVELS, DecoderLayer, MotionHead, encode_boxes, focal_loss, hungarian_match,
+                              relative_transforms)
+from perception.partition import (LocalAggregation, PartitionGeometry, extract_units, partition_geometry,
+                                  scatter_tokens, scatter_units, to_ring, unit_row_tokens)
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FrameState:
+    """Everything one frame contributes to later frames (the inference cache holds T of these).
+
+    feats: per level (B, N, C, h, w) FPN maps; flats: the same channels-last, (B N h w, C);
+    tokens: (B, L, 2, Kh, R, C) flow-unit row tokens of the L flow levels (None for the baseline);
+    units: level -> (B, C, h, 2, Kh, P) aggregated units (aggregation levels only); geoms: level ->
+    PartitionGeometry; pose (B, 3) world (x, y, heading); timestamp (B,) [s]; intrinsics (B, N, 3, 3);
+    extrinsics (B, N, 4, 4) ego -> camera.
+    """
+
+    feats: tuple[torch.Tensor, ...]
+    flats: tuple[torch.Tensor, ...]
+    tokens: torch.Tensor | None
+    units: dict[int, torch.Tensor]
+    geoms: dict[int, PartitionGeometry]
+    pose: torch.Tensor
+    timestamp: torch.Tensor
+    intrinsics: torch.Tensor
+    extrinsics: torch.Tensor
+
+
+class FlowADModel(nn.Module):
+    """See the module docstring. Construct with a `PerceptionConfig`."""
+
+    def __init__(self, config: PerceptionConfig) -> None:
+        super().__init__()
+        self.config = config
+        m, fl = config.model, config.flow
+        C = m.embed_dim
+        self.N = m.num_cameras
+        self.K = m.image_width // 4 // fl.unit_sizes[0]  # units per camera, equal on every level
+        self.Kh = self.N * self.K // 2
+        self.U = 2 * self.Kh
+        self.backbone = Backbone(channels=m.backbone_channels, embed_dim=C)
+        self.flow_levels = fl.flow_levels(NUM_LEVELS) if fl.active else ()
+        self.agg_levels = tuple(lv for lv in self.flow_levels if fl.aggregation and lv in fl.aggregation_levels)
+        L = len(self.flow_levels)
+        self.aggregation = nn.ModuleDict({
+            str(lv): LocalAggregation(dim=C, unit_size=fl.unit_sizes[lv], agg_range=fl.aggregation_range,
+                                      attention=lv in fl.aggregation_attn_levels, num_heads=m.num_heads)
+            for lv in self.agg_levels})
+        self.spatial = SpatialFlow(dim=C, num_levels=L, units_per_half=self.Kh, rows=fl.flow_rows,
+                                   num_heads=m.num_heads, latent_dim=fl.latent_dim) if fl.spatial and L else None
+        self.temporal = TemporalFlow(dim=C, num_levels=L, num_units=self.U, rows=fl.flow_rows,
+                                     num_frames=m.num_frames, num_heads=m.num_heads,
+                                     latent_dim=fl.latent_dim) if fl.temporal and L else None
+        n_in = int(fl.spatial) + int(fl.temporal)
+        self.fusion = TokenFusion(C, n_in) if n_in and L else None
+        self.enhancement = fl.object_enhancement and L > 0
+        if self.enhancement:
+            self.unit_embed = nn.Parameter(torch.randn(L, self.U, C) * 0.02)
+            self.unit_proj = nn.Linear(C, C)
+
+        self.query_embed = nn.Parameter(torch.randn(m.num_queries, C) * 0.02)
+        self.init_boxes = nn.Parameter(self._initial_boxes())
+        self.pos_mlp = nn.Sequential(nn.Linear(10, C), nn.ReLU(), nn.Linear(C, C))
+        self.layers = nn.ModuleList([
+            DecoderLayer(dim=C, num_heads=m.num_heads, num_frames=m.num_frames,
+                         num_learned_points=m.num_learned_points, enhancement=self.enhancement)
+            for _ in range(m.num_decoder_layers)])
+        self.motion = MotionHead(dim=C, modes=m.motion_modes, steps=m.motion_steps)
+
+    def _initial_boxes(self) -> torch.Tensor:
+        m = self.config.model
+        gx, gy = m.anchor_grid
+        g = torch.Generator().manual_seed(0)
+        xs = torch.linspace(-0.9, 0.9, gx) * m.detection_range_m
+        ys = torch.linspace(-1, 1, gy) * m.anchor_y_range_m if gy > 1 else torch.zeros(1)
+        grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+        extra = m.num_queries - grid.shape[0]
+        rnd = (torch.rand(extra, 2, generator=g) * 2 - 1) * torch.tensor([m.detection_range_m, m.anchor_y_range_m])
+        xy = torch.cat([grid, rnd])
+        boxes = torch.zeros(m.num_queries, 10)
+        boxes[:, :2] = xy
+        boxes[:, 2] = 0.75
+        boxes[:, 3:6] = torch.tensor([5.0, 2.0, 1.5]).log()
+        boxes[:, 7] = 1.0
+        return boxes
+
+    # ------------------------------------------------------------------ per-frame encoding
+    def encode_frame(self, images: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
+                     poses: torch.Tensor, timestamp: torch.Tensor) -> FrameState:
+        """images (B, N, 3, H, W) in [0, 1]; intrinsics (B, N, 3, 3); extrinsics (B, N, 4, 4);
+        poses (B, 3, 3) executed world poses (x, y, heading) at t-2, t-1, t; timestamp (B,) [s]."""
+        B, N = images.shape[:2]
+        m, fl = self.config.model, self.config.flow
+        feats = self.backbone(images.reshape(B * N, *images.shape[2:]))
+        feats = tuple(f.reshape(B, N, *f.shape[1:]) for f in feats)
+        tokens, units_d, geoms = None, {}, {}
+        if self.flow_levels:
+            start_px = partition_start_column(poses, intrinsics, extrinsics, m.image_width, enabled=fl.start_point)
+            sizes = unit_size_scales(poses, ego_width_m=fl.ego_width_m, power=fl.size_power,
+                                     enabled=fl.size_adjustment)
+            toks = []
+            for lvl in self.flow_levels:
+                P = fl.unit_sizes[lvl]
+                w = feats[lvl].shape[-1]
+                ring = to_ring(feats[lvl])  # (B, C, h, N w)
+                boundary = torch.round(start_px * w / m.image_width).long() % (N * w)
+                p_l, p_r = scaled_unit_sizes(sizes, P, fl.max_size_scale)
+                geom = partition_geometry(boundary, p_l, p_r, ring_width=N * w, units_per_half=self.Kh, base_size=P)
+                if lvl in self.agg_levels:
+                    units = self.aggregation[str(lvl)](extract_units(ring, geom))  # (B, C, h, 2, Kh, P)
+                    units_d[lvl] = units
+                    toks.append(unit_row_tokens(units, fl.flow_rows))
+                else:
+                    # Tokens only: pool rows first, then partition the thin ring (same result, cheaper).
+                    thin = _pool_rows(ring, fl.flow_rows)
+                    toks.append(unit_row_tokens(extract_units(thin, geom), fl.flow_rows))
+                geoms[lvl] = geom
+            tokens = torch.stack(toks, dim=1)  # (B, L, 2, Kh, R, C)
+        return FrameState(feats, tuple(_flat(f) for f in feats), tokens, units_d, geoms, poses[:, -1], timestamp,
+                          intrinsics, extrinsics)
+
+    # ------------------------------------------------------------------ flow + heads over T frames
+    def decode(self, frames: list[FrameState]) -> dict[str, Any]:
+        """frames: the T cached frames, oldest first (repeat the oldest to pad a short history).
+
+        Returns logits (L, B, M), boxes (L, B, M, 10) box codes, motion (B, M, K, S, 2) positions
+        relative to the box centre [m], mode_logits (B, M, K), and aux losses {spatial_kl, temporal_kl}
+        (training with prediction losses only).
+        """
+        m, fl = self.config.model, self.config.flow
+        cur = frames[-1]
+        B, N = cur.feats[0].shape[:2]
+        flats_cur = list(cur.flats)
+        aux: dict[str, torch.Tensor] = {}
+        flow_tokens, col_units = None, {}
+        if self.flow_levels:
+            tok = cur.tokens  # (B, L, 2, Kh, R, C)
+            Lf, R, C = tok.shape[1], tok.shape[4], tok.shape[5]
+            preds = []
+            if self.spatial is not None:
+                prev = frames[-2] if len(frames) > 1 else cur
+                s_pred = self.spatial(tok, prev.tokens[:, :, :, 0])
+                if fl.prediction_losses and self.training:
+                    aux["spatial_kl"] = self.spatial.loss(s_pred, tok, fl.kl_alpha)
+                preds.append(s_pred)
+            if self.temporal is not None:
+                seq = [f.tokens.reshape(B, Lf, self.U, R, C) for f in frames]
+                train_all = self.training and fl.prediction_losses
+                steps = range(1, len(seq)) if train_all else [max(1, len(seq) - 1)]
+                kls = []
+                for t in steps:
+                    t_pred = self.temporal.step(seq[t - 1] if len(seq) > 1 else seq[0], t)
+                    if train_all:
+                        kls.append(self.temporal.loss(t_pred, seq[t], fl.kl_alpha))
+                if kls:
+                    aux["temporal_kl"] = torch.stack(kls).mean()
+                preds.append(t_pred.reshape(tok.shape))
+            delta = self.fusion(preds) if self.fusion is not None else None  # (B, L, 2, Kh, R, C)
+            for i, lvl in enumerate(self.flow_levels):
+                geom = cur.geoms[lvl]
+                h = cur.feats[lvl].shape[3]
+                if lvl not in self.agg_levels and delta is None:
+                    continue
+                raw_ring = to_ring(cur.feats[lvl])
+                fused = scatter_units(cur.units[lvl], geom, raw_ring) if lvl in self.agg_levels else raw_ring
+                if delta is not None:
+                    fused = fused + scatter_tokens(delta[:, i], geom, h)
+                flats_cur[lvl] = _ring_flat(fused, N)
+            if self.enhancement:
+                summary = tok.mean(dim=4) + sum(p.mean(dim=4) for p in preds)  # (B, L, 2, Kh, C)
+                flow_tokens = (self.unit_proj(summary.reshape(B, Lf, self.U, C)) + self.unit_embed).reshape(B, -1, C)
+                col_units = {lvl: cur.geoms[lvl].col_unit for lvl in self.flow_levels}
+
+        # Head context: channels-last features of every frame, the current one fused.
+        flats = [f.flats for f in frames[:-1]]
+        flats.append(tuple(flats_cur))
+        T = len(frames)
+        poses = torch.stack([f.pose for f in frames], dim=1)
+        ts = torch.stack([f.timestamp for f in frames], dim=1)
+        intr = torch.stack([f.intrinsics for f in frames], 1)  # (B, T, N, 3, 3)
+        extr = torch.stack([f.extrinsics for f in frames], 1)  # (B, T, N, 4, 4)
+        rel_A, rel_b = relative_transforms(poses)
+        rows = [x.shape[0] for x in flats[0]]
+        offsets = torch.tensor([[sum(rows[:lvl]) + t * sum(rows) for lvl in range(NUM_LEVELS)] for t in range(T)])
+        ctx = {
+            "flat_all": torch.cat([x for fr in flats for x in fr], dim=0),
+            "offsets": offsets,
+            "level_hw_t": torch.tensor([list(f.shape[-2:]) for f in cur.feats]),
+            "dt": (ts[:, -1:] - ts).to(poses.dtype),
+            "rel_A": rel_A,
+            "rel_b": rel_b,
+            "proj": intr @ extr[..., :3, :],
+            "image_size": (m.image_height, m.image_width),
+            "flow_tokens": flow_tokens,
+            "col_units": col_units,
+            "num_units": self.U,
+        }
+        if T != m.num_frames:
+            raise ValueError(f"decode needs {m.num_frames} frames (model.num_frames), got {T}")
+        box = self.init_boxes[None].expand(B, -1, -1)
+        query = self.query_embed[None].expand(B, -1, -1)
+        logits, boxes = [], []
+        for layer in self.layers:
+            pos = self.pos_mlp(self._normalise(box))
+            query, logit, box = layer(query, pos, box, ctx)
+            logits.append(logit)
+            boxes.append(box)
+        traj, mode_logits = self.motion(query, box)
+        return {"logits": torch.stack(logits), "boxes": torch.stack(boxes), "motion": traj,
+                "mode_logits": mode_logits, "aux": aux}
+
+    def _normalise(self, box: torch.Tensor) -> torch.Tensor:
+        r = self.config.model.detection_range_m
+        scale = torch.tensor([r, r, 1, 1, 1, 1, 1, 1, 10, 10], dtype=box.dtype)
+        return box.detach() / scale
+
+    # ------------------------------------------------------------------ training clip
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
+        """batch: images (B, T, N, 3, H, W), intrinsics (B, T, N, 3, 3), extrinsics (B, T, N, 4, 4),
+        ego_poses (B, T + 2, 3) world (x, y, heading), timestamp (B, T)."""
+        T = batch["images"].shape[1]
+        frames = []
+        for t in range(T):
+            grad = t == T - 1 or self.config.train.history_grad or not self.training
+            with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
+                frames.append(self.encode_frame(batch["images"][:, t], batch["intrinsics"][:, t],
+                                                batch["extrinsics"][:, t], batch["ego_poses"][:, t:t + 3],
+                                                batch["timestamp"][:, t]))
+        return self.decode(frames)
+
+    # ------------------------------------------------------------------ losses
+    def loss(self, out: dict[str, Any], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Per-layer Hungarian detection losses, motion WTA losses (last layer), flow KL losses.
+
+        batch: boxes (B, G, 10) [x, y, z, l, w, h, yaw, vx, vy, id], box_mask (B, G),
+        agent_future (B, G, S, 2), agent_future_mask (B, G, S).
+        """
+        lc, fl = self.config.loss, self.config.flow
+        code_w = torch.tensor(lc.box_code_weights)
+        B = batch["boxes"].shape[0]
+        gts = [encode_boxes(batch["boxes"][b][batch["box_mask"][b]].float()) for b in range(B)]
+        n_gt = max(1.0, float(sum(g.shape[0] for g in gts)))
+        losses: dict[str, torch.Tensor] = {}
+        L = out["logits"].shape[0]
+        last_match = []
+        for layer in range(L):
+            logits, boxes = out["logits"][layer], out["boxes"][layer]
+            target = torch.zeros_like(logits)
+            box_l = logits.new_zeros(())
+            matches = []
+            for b in range(B):
+                pi, gi = hungarian_match(logits[b], boxes[b], gts[b], cls_weight=lc.match_cls_weight,
+                                         box_weight=lc.match_box_weight, code_weights=code_w,
+                                         alpha=lc.focal_alpha, gamma=lc.focal_gamma)
+                matches.append((pi, gi))
+                if len(pi):
+                    target[b, pi] = 1.0
+                    box_l = box_l + ((boxes[b, pi] - gts[b][gi]).abs() * code_w).sum()
+            losses[f"cls_l{layer}"] = lc.cls_weight * focal_loss(logits, target, lc.focal_alpha, lc.focal_gamma) / n_gt
+            losses[f"box_l{layer}"] = lc.box_weight * box_l / n_gt
+            last_match = matches
+        # Motion: winner-takes-all on the last layer's matches.
+        traj, mode_logits = out["motion"], out["mode_logits"]
+        reg = traj.new_zeros(())
+        cls = traj.new_zeros(())
+        n_mot = 0
+        for b, (pi, gi) in enumerate(last_match):
+            if not len(pi):
+                continue
+            valid_g = torch.nonzero(batch["box_mask"][b]).squeeze(1)[torch.as_tensor(gi)]
+            fut = batch["agent_future"][b, valid_g].float() - batch["boxes"][b, valid_g, None, :2].float()
+            fm = batch["agent_future_mask"][b, valid_g].float()  # (n, S)
+            keep = fm.sum(-1) > 0
+            if not keep.any():
+                continue
+            pred = traj[b, torch.as_tensor(pi)][keep]  # (n, K, S, 2)
+            fut, fm = fut[keep], fm[keep]
+            err = (pred - fut[:, None]).norm(dim=-1)  # (n, K, S)
+            ade = (err * fm[:, None]).sum(-1) / fm.sum(-1, keepdim=True)
+            best = ade.argmin(dim=1)
+            diff = (pred[torch.arange(len(best)), best] - fut).abs().sum(-1)  # (n, S)
+            reg = reg + ((diff * fm).sum(-1) / fm.sum(-1)).sum()
+            cls = cls + torch.nn.functional.cross_entropy(mode_logits[b, torch.as_tensor(pi)][keep], best,
+                                                          reduction="sum")
+            n_mot += len(best)
+        n_mot = max(1, n_mot)
+        losses["motion_reg"] = lc.motion_reg_weight * reg / n_mot
+        losses["motion_cls"] = lc.motion_cls_weight * cls / n_mot
+        for k, v in out["aux"].items():
+            losses[k] = fl.kl_weight * v
+        losses["total"] = sum(losses.values())
+        return losses
+
+
+def _pool_rows(ring: torch.Tensor, rows: int) -> torch.Tensor:
+    """Average the ring's rows into `rows` groups: (B, C, h, W) -> (B, C, rows, W)."""
+    B, C, h, W = ring.shape
+    if h % rows == 0:
+        return ring.reshape(B, C, rows, h // rows, W).mean(3)
+    return F.adaptive_avg_pool2d(ring, (rows, W))
+
+
+def _ring_flat(ring: torch.Tensor, num_cameras: int) -> torch.Tensor:
+    """(B, C, h, N w) ring -> channels-last rows (B N h w, C)."""
+    B, C, h, W = ring.shape
+    return ring.reshape(B, C, h, num_cameras, W // num_cameras).permute(0, 3, 2, 4, 1).reshape(-1, C)
+
+
+def _flat(feat: torch.Tensor) -> torch.Tensor:
+    """(B, N, C, h, w) -> channels-last rows (B N h w, C) for point sampling."""
+    return feat.permute(0, 1, 3, 4, 2).reshape(-1, feat.shape[2])
+
+
+# ---------------------------------------------------------------------- checkpoints
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, or does not match the model/config."""
+
+
+def _diff_dicts(a: dict, b: dict, prefix: str = "") -> list[str]:
+    keys = []
+    for k in sorted(set(a) | set(b)):
+        full = f"{prefix}{k}"
+        if k not in a or k not in b:
+            keys.append(full)
+        elif isinstance(a[k], dict) and isinstance(b[k], dict):
+            keys += _diff_dicts(a[k], b[k], full + ".")
+        elif _norm(a[k]) != _norm(b[k]):
+            keys.append(full)
+    return keys
+
+
+def _norm(v: Any) -> Any:
+    return tuple(v) if isinstance(v, (list, tuple)) else v
+
+
+def save_checkpoint(path: str | Path, model: FlowADModel, *, extra: dict[str, Any] | None = None) -> None:
+    """Write {version, config, state_dict, extra} atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"version": CHECKPOINT_VERSION, "config": model.config.to_dict(), "state_dict": model.state_dict(),
+                "extra": extra or {}}, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(path: str | Path, config: PerceptionConfig | None = None) -> tuple[FlowADModel, dict[str, Any]]:
+    """Build the model from the config embedded in the checkpoint and load its weights.
+
+    If `config` is given and differs from the embedded one (model or flow sections), raise
+    CheckpointError naming the differing keys. Returns (model in eval mode, extra dict).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
+        raise CheckpointError(f"checkpoint {path} is unreadable: {exc}") from exc
+    if not isinstance(blob, dict) or "config" not in blob or "state_dict" not in blob:
+        raise CheckpointError(f"checkpoint {path} has no embedded config/state_dict")
+    try:
+        embedded = config_from_dict(blob["config"])
+    except ConfigError as exc:
+        raise CheckpointError(f"checkpoint {path}: embedded config invalid: {exc}") from exc
+    if config is not None:
+        diff = [k for k in _diff_dicts(config.to_dict(), embedded.to_dict()) if k.split(".")[0] in ("model", "flow")]
+        if diff:
+            raise CheckpointError(f"checkpoint {path} was trained with a different config: {', '.join(diff)}")
+    model = FlowADModel(embedded)
+    own = model.state_dict()
+    sd = blob["state_dict"]
+    missing = [k for k in own if k not in sd]
+    unexpected = [k for k in sd if k not in own]
+    bad = [k for k in sd if k in own and tuple(sd[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or bad:
+        raise CheckpointError(f"checkpoint {path} does not match the model: missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]}, shape mismatch {bad[:5]}")
+    model.load_state_dict(sd)
+    model.eval()
+    return model, blob.get("extra", {})
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def model_summary(model: FlowADModel) -> dict[str, Any]:
+    return {"parameters": count_parameters(model), "flow_levels": list(model.flow_levels),
+            "flow": dataclasses.asdict(model.config.flow)}
+

@@ -1,0 +1,235 @@
+"""Ego-guided scene partition (paper 3.1): camera ring, start point, dynamic sizes, units,
+local aggregation, and the inverse map from units back to feature columns.
+
+The six cameras' level-l feature maps are concatenated along width in ring order
+(F, FR, BR, B, BL, FL) into one ring of N*w columns, so padding a camera with its neighbours'
+columns is just the ring's wrap-around. From the start boundary b (integer ring column) the
+ring is cut into K*N/2 units going right (the ego-right half) and K*N/2 going left (the
+ego-left half), of P_right and P_left columns. Each unit is resampled (linear interpolation
+along width) to the level's base size P, so all units have the same shape; with
+P_left = P_right = P and an integer b the units are exactly the feature columns.
+
+Layout: units are (B, C, h, 2, Kh, P), width last; `[:, :, :, 0]` is the left half,
+`[:, :, :, 1]` the right half, index k grows outward from the start; inside a unit columns keep
+image order (left to right). Unit ids (for `col_unit`, tokens) are half * Kh + k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def to_ring(feat: torch.Tensor) -> torch.Tensor:
+    """(B, N, C, h, w) per-camera maps -> (B, C, h, N w) ring."""
+    B, N, C, h, w = feat.shape
+    return feat.permute(0, 2, 3, 1, 4).reshape(B, C, h, N * w)
+
+
+def from_ring(ring: torch.Tensor, num_cameras: int) -> torch.Tensor:
+    """(B, C, h, N w) ring -> (B, N, C, h, w)."""
+    B, C, h, W = ring.shape
+    return ring.reshape(B, C, h, num_cameras, W // num_cameras).permute(0, 3, 1, 2, 4)
+
+
+@dataclass(frozen=True)
+class PartitionGeometry:
+    """Where the units of one level lie on the ring, for a batch.
+
+    boundary: (B,) long start boundary b [ring columns]; size_left/size_right: (B,) long unit
+    widths [columns]; sample_pos: (B, 2, Kh, P) float column centres sampled by each unit;
+    col_index: (B, W) long index of each ring column into the flattened (2, Kh, P) unit columns;
+    col_unit: (B, W) long unit id (half * Kh + k) covering each column, -1 where none does.
+    """
+
+    boundary: torch.Tensor
+    size_left: torch.Tensor
+    size_right: torch.Tensor
+    sample_pos: torch.Tensor
+    col_index: torch.Tensor
+    col_unit: torch.Tensor
+
+
+def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_right: torch.Tensor, *,
+                       ring_width: int, units_per_half: int, base_size: int) -> PartitionGeometry:
+    """Sampling positions of every unit and the inverse column -> unit map (see module doc)."""
+    B = boundary.shape[0]
+    Kh, P, W = units_per_half, base_size, ring_width
+    b = boundary.to(torch.float32)[:, None, None]
+    pl = size_left.to(torch.float32)[:, None, None]
+    pr = size_right.to(torch.float32)[:, None, None]
+    k = torch.arange(Kh, dtype=torch.float32)[None, :, None]
+    p = torch.arange(P, dtype=torch.float32)[None, None, :]
+    right = b + k * pr + (p + 0.5) * pr / P  # (B, Kh, P) continuous positions (column centres at c + 0.5)
+    left = b - (k + 1) * pl + (p + 0.5) * pl / P
+    sample_pos = torch.stack([left, right], dim=1)
+
+    c = torch.arange(W, dtype=torch.float32)[None, :] + 0.5  # (1, W)
+    bb = boundary.to(torch.float32)[:, None]
+    pl1, pr1 = size_left.to(torch.float32)[:, None], size_right.to(torch.float32)[:, None]
+    d_r = torch.remainder(c - bb, W)
+    d_l = torch.remainder(bb - c, W)
+    cov_r = d_r < Kh * pr1
+    cov_l = d_l < Kh * pl1
+    use_r = cov_r & (~cov_l | (d_r <= d_l))
+    k_r = torch.floor(d_r / pr1).clamp(max=Kh - 1)
+    p_r = torch.floor((d_r - k_r * pr1) / pr1 * P).clamp(0, P - 1)
+    k_l = torch.floor(d_l / pl1).clamp(max=Kh - 1)
+    p_l = torch.floor((pl1 - (d_l - k_l * pl1)) / pl1 * P).clamp(0, P - 1)
+    idx_r = Kh * P + k_r * P + p_r
+    idx_l = k_l * P + p_l
+    col_index = torch.where(use_r, idx_r, idx_l).long()
+    covered = cov_r | cov_l
+    unit = torch.where(use_r, Kh + k_r, k_l).long()
+    col_unit = torch.where(covered, unit, torch.full_like(unit, -1))
+    col_index = torch.where(covered, col_index, torch.zeros_like(col_index))
+    return PartitionGeometry(boundary.long(), size_left.long(), size_right.long(), sample_pos, col_index, col_unit)
+
+
+def extract_units(ring: torch.Tensor, geom: PartitionGeometry) -> torch.Tensor:
+    """Resample the ring (B, C, h, W) into units (B, C, h, 2, Kh, P) (linear along width, wrapping).
+
+    Units are kept width-last so the aggregation's linear map over columns needs no transpose.
+    """
+    B, C, h, W = ring.shape
+    _, _, Kh, P = geom.sample_pos.shape
+    x = geom.sample_pos.reshape(B, -1) - 0.5  # (B, S) in column-index space
+    x0 = torch.floor(x)
+    frac = (x - x0).to(ring.dtype)
+    i0 = torch.remainder(x0.long(), W)
+    S = x.shape[1]
+    if bool((frac == 0).all()):  # unit columns are whole ring columns: a plain gather
+        out = torch.gather(ring, 3, i0[:, None, None, :].expand(B, C, h, S))
+    else:
+        i1 = torch.remainder(i0 + 1, W)
+        g0 = torch.gather(ring, 3, i0[:, None, None, :].expand(B, C, h, S))
+        g1 = torch.gather(ring, 3, i1[:, None, None, :].expand(B, C, h, S))
+        out = g0 + (g1 - g0) * frac[:, None, None, :]
+    return out.reshape(B, C, h, 2, Kh, P)
+
+
+def scatter_units(units: torch.Tensor, geom: PartitionGeometry, fallback: torch.Tensor) -> torch.Tensor:
+    """Inverse of `extract_units`: units (B, C, h, 2, Kh, P) -> ring (B, C, h, W).
+
+    Each ring column takes the unit column covering it (the half nearer the start wins where
+    the halves overlap); columns no unit covers keep `fallback` (B, C, h, W).
+    """
+    B, C, h = units.shape[:3]
+    W = geom.col_index.shape[1]
+    flat = units.reshape(B, C, h, -1)
+    out = torch.gather(flat, 3, geom.col_index[:, None, None, :].expand(B, C, h, W))
+    covered = (geom.col_unit >= 0)[:, None, None, :]
+    return torch.where(covered, out, fallback)
+
+
+def scatter_tokens(tokens: torch.Tensor, geom: PartitionGeometry, h: int) -> torch.Tensor:
+    """Broadcast row tokens (B, 2, Kh, R, C) over their units' columns and rows: ring (B, C, h, W),
+    zero where no unit covers a column."""
+    B, two, Kh, R, C = tokens.shape
+    W = geom.col_unit.shape[1]
+    t = tokens.permute(0, 4, 3, 1, 2).reshape(B, C, R, two * Kh)  # (B, C, R, U)
+    unit = geom.col_unit.clamp_min(0)
+    out = torch.gather(t, 3, unit[:, None, None, :].expand(B, C, R, W))  # (B, C, R, W)
+    rows = torch.div(torch.arange(h) * R, h, rounding_mode="floor")
+    out = out.index_select(2, rows)
+    return out * (geom.col_unit >= 0)[:, None, None, :].to(out.dtype)
+
+
+def units_to_ring_order(units: torch.Tensor) -> torch.Tensor:
+    """(B, C, h, 2, Kh, P) halves -> (B, C, h, 2 Kh, P) in ring order [L_{Kh-1} .. L_0, R_0 .. R_{Kh-1}]."""
+    return torch.cat([units[:, :, :, 0].flip(3), units[:, :, :, 1]], dim=3)
+
+
+def units_from_ring_order(seq: torch.Tensor) -> torch.Tensor:
+    """Inverse of `units_to_ring_order`."""
+    Kh = seq.shape[3] // 2
+    return torch.stack([seq[:, :, :, :Kh].flip(3), seq[:, :, :, Kh:]], dim=3)
+
+
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> torch.Tensor:
+    """Plain multi-head scaled dot-product attention on (S, Lq, D), (S, Lk, D) -> (S, Lq, D).
+
+    Hand-written because the fused CPU kernels carry a fixed overhead that dominates for the
+    many tiny sequences here (3-24 tokens)."""
+    S, Lq, D = q.shape
+    d = D // heads
+    qh = q.reshape(S, Lq, heads, d).transpose(1, 2)
+    kh = k.reshape(S, -1, heads, d).transpose(1, 2)
+    vh = v.reshape(S, -1, heads, d).transpose(1, 2)
+    w = torch.softmax(qh @ kh.transpose(-1, -2) * (d ** -0.5), dim=-1)
+    return (w @ vh).transpose(1, 2).reshape(S, Lq, D)
+
+
+class MultiHeadAttention(nn.Module):
+    """Pre-projected multi-head attention (q, k, v, out linears) over (S, L, D) tensors."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        return self.out(attention(self.q(q), self.k(k), self.v(v), self.heads))
+
+
+class LocalAggregation(nn.Module):
+    """Concatenate each unit with its (range-1)/2 neighbours on each side along width (range*P
+    columns), optionally self-attend over those columns per row, then map range*P -> P columns
+    with a linear layer (initialised to pick the centre unit, so it starts as the identity).
+
+    Input/output units (B, C, h, 2, Kh, P).
+    """
+
+    # The window is taken over the ring-ordered unit columns; with dynamic sizes those are the
+    # resampled units, so neighbours are always the adjacent units of the partition.
+
+    def __init__(self, *, dim: int, unit_size: int, agg_range: int, attention: bool, num_heads: int) -> None:
+        super().__init__()
+        self.P, self.n = unit_size, agg_range
+        self.attention = attention
+        if attention:
+            self.norm = nn.LayerNorm(dim)
+            self.attn = MultiHeadAttention(dim, num_heads)
+            self.pos = nn.Parameter(torch.zeros(agg_range * unit_size, dim))
+        self.reduce = nn.Linear(agg_range * unit_size, unit_size)
+        with torch.no_grad():
+            self.reduce.weight.zero_()
+            self.reduce.bias.zero_()
+            centre = (agg_range // 2) * unit_size
+            for i in range(unit_size):
+                self.reduce.weight[i, centre + i] = 1.0
+
+    def forward(self, units: torch.Tensor) -> torch.Tensor:
+        B, C, h, _, Kh, P = units.shape
+        seq = units_to_ring_order(units).reshape(B, C, h, 2 * Kh * P)  # ring-ordered columns
+        pad = (self.n // 2) * P
+        padded = torch.cat([seq[..., -pad:], seq, seq[..., :pad]], dim=-1) if pad else seq  # ring wrap
+        local = padded.unfold(-1, self.n * P, P)  # (B, C, h, U, nP) window view, neighbours left..right
+        if self.attention:
+            x = local.permute(0, 2, 3, 4, 1).reshape(-1, self.n * P, C)  # (B h U, nP, C)
+            xn = self.norm(x)
+            q = xn + self.pos
+            x = x + self.attn(q, q, xn)
+            local = x.reshape(B, h, 2 * Kh, self.n * P, C).permute(0, 4, 1, 2, 3)
+        out = self.reduce(local)  # (B, C, h, U, P)
+        return units_from_ring_order(out)
+
+
+def unit_row_tokens(units: torch.Tensor, rows: int) -> torch.Tensor:
+    """Summarise units (B, C, h, 2, Kh, P) as `rows` tokens each: (B, 2, Kh, rows, C)."""
+    B, C, h, two, Kh, P = units.shape
+    x = units.mean(dim=5)  # (B, C, h, 2, Kh)
+    if h != rows and h % rows == 0:
+        x = x.reshape(B, C, rows, h // rows, two, Kh).mean(3).permute(0, 1, 3, 4, 2)
+    elif h != rows:
+        x = F.adaptive_avg_pool1d(x.permute(0, 1, 3, 4, 2).reshape(B, C * two * Kh, h), rows)
+        x = x.reshape(B, C, two, Kh, rows)
+    else:
+        x = x.permute(0, 1, 3, 4, 2)
+    return x.permute(0, 2, 3, 4, 1)  # (B, 2, Kh, rows, C)

@@ -1,0 +1,101 @@
+"""Detection and motion metrics on cases worked out by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.metrics import (FrameDetections, average_precision, box_iou_aligned, detection_metrics,
+                                match_frames, min_ade_fde, motion_metrics, nds, tp_error_curve, yaw_diff)
+
+
+def _box(x, y, l=5.0, w=2.0, h=1.5, yaw=0.0, vx=0.0, vy=0.0):
+    return [x, y, 0.75, l, w, h, yaw, vx, vy]
+
+
+def test_perfect_detections_give_map_one_and_zero_errors():
+    gt = np.array([_box(10, 0, vx=20), _box(-20, 4, vx=15)])
+    fr = FrameDetections(gt.copy(), np.array([0.9, 0.8]), gt)
+    m = detection_metrics([fr])
+    assert m["mAP"] == pytest.approx(1.0)
+    assert m["mATE"] == pytest.approx(0.0) and m["mASE"] == pytest.approx(0.0)
+    assert m["mAOE"] == pytest.approx(0.0) and m["mAVE"] == pytest.approx(0.0)
+    assert m["NDS"] == pytest.approx((5 + 4) / 10)
+
+
+def test_ap_hand_case_half_recall():
+    # 2 GT, one TP at the top score and one FP: precision 1 up to recall 0.5, then the curve has
+    # (rec 0.5, prec 0.5); np.interp right=0 gives 0 beyond recall 0.5.
+    tp = np.array([True, False])
+    ap = average_precision(tp, n_gt=2)
+    grid = np.linspace(0, 1, 101)[11:]
+    p = np.interp(grid, [0.5, 0.5], [1.0, 0.5], right=0)
+    expect = np.clip(p - 0.1, 0, None).mean() / 0.9
+    assert ap == pytest.approx(expect)
+    assert 0.4 < ap < 0.5
+
+
+def test_matching_thresholds_and_greedy_order():
+    gt = np.array([_box(0, 0)])
+    preds = np.array([_box(0.8, 0), _box(0.1, 0)])  # the higher score takes the GT even if farther
+    fr = FrameDetections(preds, np.array([0.9, 0.5]), gt)
+    scores, tp, matches = match_frames([fr], 1.0)
+    assert tp.tolist() == [True, False] and matches[0][1] == 0
+    _, tp05, _ = match_frames([fr], 0.5)
+    assert tp05.tolist() == [False, True]
+    m = detection_metrics([fr])
+    # thresholds 1, 2, 4: (TP, FP) with 1 GT; at 0.5: (FP, TP) -> precision 0.5 at recall 1
+    ap_tp_fp = average_precision(np.array([True, False]), 1)
+    ap05 = average_precision(np.array([False, True]), 1)
+    # np.interp at the duplicated recall 1.0 takes the later precision (0.5) for the last bin only
+    assert ap_tp_fp == pytest.approx((89 * 0.9 + 0.4) / 90 / 0.9)
+    # (FP, TP): curve from (recall 0, precision 0) to (1, 0.5), linear in between
+    assert ap05 == pytest.approx(np.clip(0.5 * np.linspace(0, 1, 101)[11:] - 0.1, 0, None).mean() / 0.9)
+    assert m["AP_per_threshold"]["0.5"] == pytest.approx(ap05)
+    assert m["mAP"] == pytest.approx((3 * ap_tp_fp + ap05) / 4)
+    assert m["mATE"] == pytest.approx(0.8)
+
+
+def test_range_filter_drops_far_objects():
+    gt = np.array([_box(10, 0), _box(60, 0)])
+    fr = FrameDetections(np.array([_box(10, 0)]), np.array([0.9]), gt)
+    assert detection_metrics([fr], max_range_m=50.0)["mAP"] == pytest.approx(1.0)
+    assert detection_metrics([fr], max_range_m=100.0)["mAP"] < 1.0
+
+
+def test_tp_errors_hand_values():
+    assert float(box_iou_aligned(np.array([[4.0, 2.0, 1.0]]), np.array([[2.0, 2.0, 1.0]]))[0]) == pytest.approx(0.5)
+    assert float(yaw_diff(np.array([3.0]), np.array([-3.0]))[0]) == pytest.approx(2 * np.pi - 6.0)
+    # every TP has error 0.3 -> the curve is flat at 0.3
+    assert tp_error_curve(np.array([0.3, 0.3]), np.array([True, True]), 2) == pytest.approx(0.3)
+    assert tp_error_curve(np.array([]), np.array([], bool), 2) == 1.0
+    assert nds(0.5, [0.2, 0.5, 2.0, 0.0]) == pytest.approx((2.5 + 0.8 + 0.5 + 0.0 + 1.0) / 10)
+
+
+def test_ase_aoe_ave_on_one_match():
+    gt = np.array([_box(0, 0, l=4, w=2, h=1, yaw=0.0, vx=10)])
+    pred = np.array([_box(0.5, 0, l=2, w=2, h=1, yaw=0.5, vx=13, vy=4)])
+    m = detection_metrics([FrameDetections(pred, np.array([0.9]), gt)])
+    assert m["mATE"] == pytest.approx(0.5)
+    assert m["mASE"] == pytest.approx(0.5)
+    assert m["mAOE"] == pytest.approx(0.5)
+    assert m["mAVE"] == pytest.approx(5.0)
+
+
+def test_min_ade_fde_and_miss_rate():
+    t = np.arange(1, 31)[:, None] * np.array([[1.0, 0.0]])
+    future = t.copy()
+    traj = np.stack([t + [0.0, 1.0], t + [0.0, 3.0]])  # offsets 1 m and 3 m
+    ade, fde = min_ade_fde(traj, future, np.ones(30, bool))
+    assert (ade, fde) == pytest.approx((1.0, 1.0))
+    mask = np.zeros(30, bool)
+    mask[:10] = True  # FDE at the last valid step
+    assert min_ade_fde(traj + np.linspace(0, 1, 30)[None, :, None] * [1, 0], future, mask)[1] == pytest.approx(
+        np.hypot(9 / 29, 1.0))
+    gt = np.array([_box(0, 0), _box(20, 0)])
+    fr = FrameDetections(gt.copy(), np.array([0.9, 0.8]), gt,
+                         pred_traj=np.stack([traj, traj + [0.0, 2.0]]),
+                         gt_future=np.stack([future, future]), gt_future_mask=np.ones((2, 30), bool))
+    mm = motion_metrics([fr])
+    assert mm["minADE"] == pytest.approx(2.0) and mm["minFDE"] == pytest.approx(2.0)
+    assert mm["MR"] == pytest.approx(0.5)  # second object: best final error 3 m > 2 m

@@ -1,0 +1,168 @@
+"""Shapes of every module, partition round trips, KL against its closed form, ablation flags."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from perception.backbone import Backbone
+from perception.config import PerceptionConfig, baseline_config
+from perception.flow import LatentHead, SpatialFlow, TemporalFlow, TokenFusion, balanced_kl, gaussian_kl
+from perception.heads import MotionHead, ObjectFlowEnhancement, decode_boxes, encode_boxes
+from perception.model import FlowADModel
+from perception.partition import (LocalAggregation, extract_units, partition_geometry, scatter_tokens,
+                                  scatter_units, unit_row_tokens, units_from_ring_order, units_to_ring_order)
+
+
+def test_backbone_levels():
+    feats = Backbone(channels=(16, 24, 48, 64, 96), embed_dim=32)(torch.rand(2, 3, 64, 128))
+    assert [tuple(f.shape) for f in feats] == [(2, 32, 16, 32), (2, 32, 8, 16), (2, 32, 4, 8), (2, 32, 2, 4)]
+
+
+@pytest.mark.parametrize("boundary", [0, 16, 100, 191])
+def test_partition_identity_sizes_round_trip(boundary):
+    ring = torch.randn(2, 5, 4, 192)
+    geom = partition_geometry(torch.tensor([boundary, 7]), torch.tensor([8, 8]), torch.tensor([8, 8]),
+                              ring_width=192, units_per_half=12, base_size=8)
+    units = extract_units(ring, geom)
+    assert units.shape == (2, 5, 4, 2, 12, 8)
+    assert (geom.col_unit >= 0).all()
+    assert torch.allclose(scatter_units(units, geom, torch.zeros_like(ring)), ring)
+    # the first right unit starts at the boundary; the first left unit ends there
+    assert torch.allclose(units[0, :, :, 1, 0, 0], ring[0, :, :, boundary])
+    assert torch.allclose(units[0, :, :, 0, 0, -1], ring[0, :, :, (boundary - 1) % 192])
+
+
+def test_partition_dynamic_sizes_cover_and_order():
+    geom = partition_geometry(torch.tensor([16]), torch.tensor([10]), torch.tensor([6]),
+                              ring_width=192, units_per_half=12, base_size=8)
+    # quadratic sizes cover more than the ring: every column belongs to some unit
+    assert (geom.col_unit >= 0).all()
+    # right half: columns 16..21 are unit 12 (first right unit), 22..27 unit 13
+    assert geom.col_unit[0, 16:22].tolist() == [12] * 6 and geom.col_unit[0, 22:28].tolist() == [13] * 6
+    # left half: columns 6..15 are unit 0 (first left unit)
+    assert geom.col_unit[0, 6:16].tolist() == [0] * 10
+    # linear sizes that undershoot the ring leave the far columns uncovered
+    g2 = partition_geometry(torch.tensor([0]), torch.tensor([5]), torch.tensor([5]),
+                            ring_width=192, units_per_half=12, base_size=8)
+    assert (g2.col_unit < 0).sum() == 192 - 120
+
+
+def test_ring_order_round_trip_and_aggregation_identity_init():
+    units = torch.randn(2, 8, 4, 2, 12, 2)
+    seq = units_to_ring_order(units)
+    assert seq.shape == (2, 8, 4, 24, 2)
+    assert torch.equal(units_from_ring_order(seq), units)
+    for attn in (False, True):
+        agg = LocalAggregation(dim=8, unit_size=2, agg_range=3, attention=attn, num_heads=2)
+        out = agg(units)
+        assert out.shape == units.shape
+        if not attn:  # the 3P -> P map starts as "take the centre unit"
+            assert torch.allclose(out, units, atol=1e-6)
+    for rng in (1, 5, 7):
+        assert LocalAggregation(dim=8, unit_size=2, agg_range=rng, attention=True, num_heads=2)(units).shape == units.shape
+
+
+def test_row_tokens_and_scatter_tokens_shapes():
+    ring = torch.randn(1, 8, 16, 192)
+    geom = partition_geometry(torch.tensor([16]), torch.tensor([8]), torch.tensor([8]),
+                              ring_width=192, units_per_half=12, base_size=8)
+    tok = unit_row_tokens(extract_units(ring, geom), 2)
+    assert tok.shape == (1, 2, 12, 2, 8)
+    # token = mean of its unit's top 8 rows and 8 columns
+    assert torch.allclose(tok[0, 1, 0, 0], ring[0, :, :8, 16:24].mean(dim=(1, 2)), atol=1e-5)
+    back = scatter_tokens(tok, geom, 16)
+    assert back.shape == (1, 8, 16, 192)
+    assert torch.allclose(back[0, :, 3, 20], tok[0, 1, 0, 0])
+
+
+def test_flow_module_shapes():
+    B, L, Kh, R, C = 2, 4, 12, 2, 16
+    tok = torch.randn(B, L, 2, Kh, R, C)
+    sp = SpatialFlow(dim=C, num_levels=L, units_per_half=Kh, rows=R, num_heads=4, latent_dim=8)
+    out = sp(tok, tok[:, :, :, 0])
+    assert out.shape == tok.shape
+    assert sp.loss(out, tok, 0.75).ndim == 0
+    tf = TemporalFlow(dim=C, num_levels=L, num_units=2 * Kh, rows=R, num_frames=3, num_heads=4, latent_dim=8)
+    prev = tok.reshape(B, L, 2 * Kh, R, C)
+    assert tf.step(prev, 2).shape == prev.shape
+    assert TokenFusion(C, 2)([out, out]).shape == tok.shape
+    mu, sigma = LatentHead(C, 8)(tok)
+    assert mu.shape == (B, L, 2, Kh, R, 8) and (sigma > 0.1).all() and (sigma < 2.1).all()
+
+
+def test_gaussian_kl_closed_form():
+    mq, sq, mp, sp = torch.tensor([0.3]), torch.tensor([0.5]), torch.tensor([-0.2]), torch.tensor([1.5])
+    expect = torch.log(sp / sq) + (sq**2 + (mq - mp) ** 2) / (2 * sp**2) - 0.5
+    assert torch.allclose(gaussian_kl(mq, sq, mp, sp), expect)
+    # hand value: ln 3 + (0.25 + 0.25) / 4.5 - 0.5
+    assert float(gaussian_kl(mq, sq, mp, sp)) == pytest.approx(1.0986123 + 0.5 / 4.5 - 0.5, rel=1e-6)
+    assert float(gaussian_kl(mq, sq, mq, sq)) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_balanced_kl_value_and_gradient_split():
+    torch.manual_seed(0)
+    mq = torch.randn(5, 4, requires_grad=True)
+    mp = torch.randn(5, 4, requires_grad=True)
+    sq = torch.full((5, 4), 0.7)
+    sp = torch.full((5, 4), 1.3)
+    loss = balanced_kl(mq, sq, mp, sp, alpha=0.75)
+    closed = (torch.log(sp / sq) + (sq**2 + (mq - mp) ** 2) / (2 * sp**2) - 0.5).sum(-1).mean()
+    assert torch.allclose(loss, closed)  # value = KL(q || p), summed over latent dims
+    loss.backward()
+    g_full = (mq - mp).detach() / sp**2 / 5
+    assert torch.allclose(mp.grad, -0.75 * g_full, atol=1e-6)  # prior gets alpha of the gradient
+    assert torch.allclose(mq.grad, 0.25 * g_full, atol=1e-6)  # posterior gets 1 - alpha
+
+
+def test_box_code_round_trip():
+    boxes = torch.tensor([[1.0, -2.0, 0.75, 5.0, 2.0, 1.5, 0.3, 20.0, -1.0]])
+    assert torch.allclose(decode_boxes(encode_boxes(boxes)), boxes, atol=1e-5)
+
+
+def test_object_enhancement_masks_uncovered_queries():
+    enh = ObjectFlowEnhancement(16, 4)
+    torch.nn.init.normal_(enh.out.weight)
+    q = torch.randn(1, 3, 16)
+    tokens = torch.randn(1, 10, 16)
+    covered = torch.zeros(1, 3, 10, dtype=torch.bool)
+    covered[0, 0, 2] = True
+    out = enh(q, tokens, covered)
+    assert torch.allclose(out[0, 1:], q[0, 1:]) and not torch.allclose(out[0, 0], q[0, 0])
+
+
+def test_motion_head_shapes():
+    traj, logits = MotionHead(dim=16, modes=6, steps=30)(torch.randn(2, 5, 16), torch.zeros(2, 5, 10))
+    assert traj.shape == (2, 5, 6, 30, 2) and logits.shape == (2, 5, 6)
+
+
+def _ablations():
+    base = baseline_config()
+    flags = ["start_point", "multi_level", "aggregation", "size_adjustment", "spatial", "temporal",
+             "prediction_losses", "object_enhancement"]
+    yield "full", PerceptionConfig()
+    yield "baseline", base
+    for f in flags:  # each module on its own over the baseline (those that need flow units get spatial)
+        kw = {f: True}
+        if f in ("start_point", "size_adjustment", "prediction_losses", "object_enhancement", "multi_level"):
+            kw["spatial"] = True
+        yield f, base.replace(flow=dataclasses.replace(base.flow, **kw))
+
+
+@pytest.mark.parametrize("name,cfg", list(_ablations()), ids=lambda x: x if isinstance(x, str) else "")
+def test_model_shapes_for_every_ablation(name, cfg, batch):
+    m = dataclasses.replace(cfg.model, num_queries=8, anchor_grid=(4, 2), num_decoder_layers=1)
+    model = FlowADModel(cfg.replace(model=m)).train()
+    out = model(batch)
+    L, B, M = 1, 2, 8
+    assert out["logits"].shape == (L, B, M) and out["boxes"].shape == (L, B, M, 10)
+    assert out["motion"].shape == (B, M, 6, 30, 2) and out["mode_logits"].shape == (B, M, 6)
+    losses = model.loss(out, batch)
+    assert torch.isfinite(losses["total"])
+    has_kl = any(k.endswith("_kl") for k in losses)
+    assert has_kl == (cfg.flow.prediction_losses and cfg.flow.any_prediction)
+    losses["total"].backward()
+    if name == "baseline":
+        assert model.flow_levels == ()

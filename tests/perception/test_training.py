@@ -1,0 +1,123 @@
+"""Losses fall when overfitting one small batch; train/resume/evaluate run end to end on a tiny
+synthetic dataset in the recorder's format; checkpoints carry their config."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from perception.config import baseline_config
+from perception.dataset import ClipDataset, DatasetError, open_dataset, read_manifest, split_episodes
+from perception.evaluate import evaluate, evaluate_checkpoint
+from perception.model import CheckpointError, FlowADModel, load_checkpoint, save_checkpoint
+from perception.train import train
+
+
+@pytest.mark.parametrize("which", ["full", "baseline"])
+def test_losses_fall_when_overfitting_one_batch(which, small_config, batch_factory):
+    cfg = small_config if which == "full" else baseline_config(small_config)
+    torch.manual_seed(0)
+    model = FlowADModel(cfg).train()
+    batch = batch_factory(B=2, G=3)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for step in range(25):
+        losses = model.loss(model(batch), batch)
+        if first is None:
+            first = {k: float(v.detach()) for k, v in losses.items()}
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+    last = {k: float(v.detach()) for k, v in model.loss(model(batch), batch).items()}
+    assert last["total"] < 0.6 * first["total"]
+    assert last["box_l1"] < first["box_l1"] and last["motion_reg"] < first["motion_reg"]
+    if which == "full":
+        assert "spatial_kl" in last and "temporal_kl" in last
+
+
+def test_dataset_clips_and_split(synthetic_dir):
+    _, eps = read_manifest(synthetic_dir)
+    train, val = split_episodes(eps, 0.5, seed=0)
+    assert len(train) == 1 and len(val) == 1 and {e.name for e in train} != {e.name for e in val}
+    assert split_episodes(eps, 0.5, seed=0) == (train, val)  # deterministic
+    ds = ClipDataset(eps, 3)
+    assert len(ds) == 16
+    item = ds[4]  # frame 4 spans chunks 0 and 1 (3 frames per chunk)
+    assert item["images"].shape == (3, 6, 3, 64, 128) and item["images"].dtype == torch.float32
+    assert item["ego_poses"].shape == (5, 3) and torch.allclose(item["ego_poses"][-1, :2], torch.zeros(2))
+    assert torch.allclose(item["timestamp"], torch.tensor([-0.2, -0.1, 0.0])) and float(item["timestamp"][-1]) == 0.0
+    assert item["boxes"].shape == (32, 10) and item["agent_future"].shape == (32, 30, 2)
+    first = ds[0]  # episode start: history repeats frame 0, poses are stationary
+    assert torch.allclose(first["ego_poses"], torch.zeros(5, 3), atol=1e-6)
+    assert torch.equal(first["images"][0], first["images"][2])
+
+
+def test_dataset_errors_name_the_file(synthetic_dir, tmp_path):
+    with pytest.raises(DatasetError, match="manifest not found"):
+        read_manifest(tmp_path)
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(synthetic_dir, broken)
+    _, eps = read_manifest(broken)
+    victim = eps[0].chunks[1]
+    victim.write_bytes(b"not a zip file")
+    ds = ClipDataset(eps, 1)
+    with pytest.raises(DatasetError, match=f"corrupt: .*{victim.name}"):
+        ds[3]
+    victim.unlink()
+    with pytest.raises(DatasetError, match=f"missing: .*{victim.name}"):
+        ClipDataset(eps, 1)[4]
+
+
+def test_train_resume_and_evaluate(synthetic_dir, small_config, tmp_path):
+    out = tmp_path / "run"
+    s1 = train(synthetic_dir, small_config, out, epochs=1, seed=0, threads=1, max_steps=2, progress=False)
+    assert s1["steps"] == 2
+    for name in ("losses.csv", "losses.png", "last.pt", "model.pt", "train_summary.json"):
+        assert (out / name).is_file(), name
+    s2 = train(synthetic_dir, small_config, out, epochs=2, seed=0, threads=1, max_steps=5, progress=False)
+    assert s2["steps"] == 5  # resumed from step 2
+    rows = (out / "losses.csv").read_text().strip().splitlines()
+    assert [int(r.split(",")[0]) for r in rows[1:]] == [1, 2, 3, 4, 5]
+    other = small_config.replace(flow=dataclasses.replace(small_config.flow, temporal=False))
+    with pytest.raises(CheckpointError, match="different config"):
+        train(synthetic_dir, other, out, epochs=2, seed=0, threads=1, max_steps=6, progress=False)
+    res = evaluate_checkpoint(out / "model.pt", synthetic_dir, tmp_path / "eval", threads=1, progress=False)
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    for key in ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE"):
+        assert key in metrics["detection"] and np.isfinite(metrics["detection"][key])
+    assert set(("minADE", "minFDE", "MR")) <= set(metrics["motion"])
+    assert res["eval"]["episodes"] == [e.name for e in open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0)[1].episodes]
+
+
+def test_checkpoint_config_mismatch_is_a_clear_error(small_config, tmp_path):
+    model = FlowADModel(small_config)
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model)
+    loaded, _ = load_checkpoint(path, small_config)
+    for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
+        assert torch.equal(a, b), k
+    other = small_config.replace(flow=dataclasses.replace(small_config.flow, spatial=False))
+    with pytest.raises(CheckpointError, match="flow.spatial"):
+        load_checkpoint(path, other)
+    # weights that do not fit the embedded config
+    blob = torch.load(path, weights_only=False)
+    blob["config"]["model"]["embed_dim"] = 32
+    torch.save(blob, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="does not match the model"):
+        load_checkpoint(tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "nope.pt")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_evaluate_runs_on_untrained_model(synthetic_dir, small_config):
+    res = evaluate(FlowADModel(small_config), synthetic_dir, split="all", max_frames_per_episode=3, progress=False)
+    assert res["eval"]["frames"] == 6
