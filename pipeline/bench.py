@@ -45,6 +45,10 @@ def run_bench(out: Path, quick: bool = False) -> dict:
 
     cam = run_camera_bench(n_frames=50 if quick else 200)
     result["camera"] = {"render_median_ms": cam["render_median_ms"], "render_p95_ms": cam["render_p95_ms"]}
+    from benchmarks.perception_bench import run_perception_bench
+
+    perc = run_perception_bench(20 if quick else 50)
+    result["perception"] = {k: perc[k] for k in ("flow_median_ms", "baseline_median_ms", "ratio") if k in perc} | {k: v for k, v in perc.items() if k.endswith("p95_ms")}
     best = next(s for s in ("full", "mpc-gt", "idm") if s in STACK_NAMES)
     result.update(bench_closed_loop(best, steps=40 if quick else 150))
     write_json(out / "bench.json", result)

@@ -55,6 +55,25 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--out", required=True, type=Path)
     col.add_argument("--no-progress", action="store_true")
 
+    tr = sub.add_parser("train", help="train the FlowAD perception model on a collected dataset")
+    tr.add_argument("--data", required=True, type=Path)
+    tr.add_argument("--config", required=True, type=Path, help="configs/perception/*.toml")
+    tr.add_argument("--out", required=True, type=Path)
+    tr.add_argument("--epochs", type=int, default=None)
+    tr.add_argument("--max-steps", type=int, default=None)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=2)
+    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    tr.add_argument("--no-progress", action="store_true")
+
+    ol = sub.add_parser("open-loop", help="open-loop perception metrics of a checkpoint on held-out episodes")
+    ol.add_argument("--checkpoint", required=True, type=Path)
+    ol.add_argument("--data", required=True, type=Path)
+    ol.add_argument("--out", required=True, type=Path)
+    ol.add_argument("--split", choices=("val", "all"), default="val")
+    ol.add_argument("--seed", type=int, default=0, help="the training seed (selects its held-out episodes)")
+    ol.add_argument("--threads", type=int, default=2)
+
     bench = sub.add_parser("bench", help="performance suite: bench.json and bench.md")
     bench.add_argument("--out", type=Path, default=Path("results/bench"))
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
@@ -72,7 +91,11 @@ def _demo(args) -> int:
     from pipeline.report import markdown_table
     from pipeline.stacks import STACK_NAMES
 
-    stack = next(s for s in DEMO_PREFERENCE if s in STACK_NAMES)
+    from pipeline.evaluate import load_stack_config
+    from pipeline.stacks import full_stack_available
+
+    available = [s for s in DEMO_PREFERENCE if s in STACK_NAMES and (s != "full" or full_stack_available(load_stack_config(None, ())))]
+    stack = available[0]
     req = EvaluateRequest(stack=stack, scenarios=DEMO_SCENARIOS, episodes=1, seed=0, out=args.out, workers=2)
     print(f"egoflow demo: stack '{stack}' on {', '.join(DEMO_SCENARIOS)} (1 episode each) -> {args.out}")
     summary = run_evaluate(req, progress=not args.no_progress)
@@ -113,6 +136,37 @@ def _collect(args) -> int:
     return 0
 
 
+def _train(args) -> int:
+    from perception.config import apply_overrides, load_config
+    from perception.train import train
+
+    if args.epochs is not None and args.epochs < 1:
+        raise ValueError(f"--epochs must be >= 1; got {args.epochs}")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1; got {args.threads}")
+    if not (args.data / "manifest.json").is_file():
+        raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
+    config = apply_overrides(load_config(args.config), list(args.set))
+    kwargs = {} if args.epochs is None else {"epochs": args.epochs}
+    summary = train(args.data, config, args.out, seed=args.seed, threads=args.threads, max_steps=args.max_steps,
+                    progress=not args.no_progress, command="egoflow " + " ".join(sys.argv[1:]), **kwargs)
+    print(f"trained {summary.get('steps')} steps in {summary.get('wall_s', 0):.0f} s -> {args.out / 'model.pt'}")
+    return 0
+
+
+def _open_loop(args) -> int:
+    import json
+
+    from perception.evaluate import evaluate_checkpoint
+
+    if not args.checkpoint.is_file():
+        raise ValueError(f"--checkpoint {args.checkpoint}: no such file")
+    result = evaluate_checkpoint(args.checkpoint, args.data, args.out, threads=args.threads, split=args.split, seed=args.seed)
+    print(json.dumps({k: result[k] for k in ("detection", "motion") if k in result}, indent=2))
+    print(f"metrics: {args.out / 'metrics.json'}")
+    return 0
+
+
 def _bench(args) -> int:
     from pipeline.bench import markdown, run_bench
 
@@ -133,7 +187,7 @@ def _scenarios(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "scenarios": _scenarios}
+    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "train": _train, "open-loop": _open_loop, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)
     except (ValueError, FileNotFoundError, KeyError) as exc:

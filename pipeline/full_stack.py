@@ -14,12 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.types import Forecast, Obstacle, PlanStatus, Trajectory
-from pipeline.convert import planning_input
-from pipeline.stacks import StackConfig, planned_path
+from planner.types import Forecast, Obstacle
+from pipeline.stacks import PlannerAgent, StackConfig
 from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
 from sims.runner import EpisodeInfo
-from sims.types import AgentOutput, Control, Observation
+from sims.types import Observation
 
 
 @dataclass(frozen=True)
@@ -64,18 +63,22 @@ def detections_to_world(dets, ego) -> list[Detection]:
     return out
 
 
-def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float) -> tuple[Obstacle, ...]:
+def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1) -> tuple[Obstacle, ...]:
+    """Tracks as planner obstacles with their most likely motion modes (renormalised), or a
+    constant-velocity forecast for tracks without one. The MPC has a fixed number of forecast
+    slots: six modes per car would leave room for a single car."""
     obstacles = []
     for tr in tracks:
         forecasts = []
         if tr.forecasts is not None and tr.forecasts.shape[1] >= horizon_steps:
             probs = tr.forecast_probs if tr.forecast_probs is not None else np.full(len(tr.forecasts), 1.0 / len(tr.forecasts))
-            order = np.argsort(-probs)
+            order = [k for k in np.argsort(-probs)[:max_modes] if probs[k] >= min_probability] or [int(np.argmax(probs))]
+            total = float(sum(probs[k] for k in order))
             for k in order:
                 pts = tr.forecasts[k, :horizon_steps]
                 d = np.diff(np.vstack([tr.position[None], pts]), axis=0)
                 headings = np.arctan2(d[:, 1], d[:, 0])
-                forecasts.append(Forecast(pts, headings, float(probs[k]), dt_s))
+                forecasts.append(Forecast(pts, headings, float(probs[k]) / total, dt_s))
         if not forecasts:
             pts = constant_velocity_forecast(tr, horizon_steps, dt_s)
             forecasts.append(Forecast(pts, np.full(horizon_steps, tr.yaw), 1.0, dt_s))
@@ -85,53 +88,42 @@ def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float) -> tuple[Obstac
     return tuple(obstacles)
 
 
-class FullStackAgent:
-    """Implements sims.runner.Agent (non-privileged, needs the camera frames)."""
-
-    privileged = False
-    needs_sensors = True
+class FullStackAgent(PlannerAgent):
+    """Implements sims.runner.Agent: non-privileged, needs the camera frames; obstacles come
+    from perception + tracking instead of ground truth."""
 
     def __init__(self, name: str, perception, planner, config: StackConfig, tracker_config: TrackerConfig, feedback: FeedbackConfig, smoother=None) -> None:
-        from planner.control import TrajectoryController
         from sims.camera import CameraRig
         from sims.recorder import camera_sensor_fn
 
-        self.name = name
+        super().__init__(name, planner, config, privileged=False, smoother=smoother)
+        self.needs_sensors = True
         self.perception = perception
-        self.planner = planner
-        self.config = config
         self.tracker = Tracker(tracker_config)
         self.feedback = feedback
-        self.smoother = smoother
-        self.controller = TrajectoryController(config.controller)
         self.sensor_fn = camera_sensor_fn(CameraRig(config.camera))
         self.tracker_state = TrackerState()
-        self._last_control = (0.0, 0.0)
 
     def reset(self, info: EpisodeInfo) -> None:
+        super().reset(info)
         self.perception.reset()
-        self.planner.reset()
         self.tracker_state = TrackerState()
-        self._last_control = (0.0, 0.0)
 
     def _pose_history(self, obs: Observation) -> list[tuple[float, float, float]]:
         hist = [(p.x, p.y, p.heading) for p in obs.ego_history]
+        step = max(obs.ego.speed, 1.0) * obs.dt_s
         if not self.feedback.feedback:
             # Fixed partition: a straight-ahead history at the current pose (collinear poses
             # leave the sizes unchanged; the forward vector hits the front camera).
             x, y, h = hist[-1]
-            step = max(obs.ego.speed, 1.0) * obs.dt_s
             hist = [(x - k * step * np.cos(h), y - k * step * np.sin(h), h) for k in range(len(hist) - 1, -1, -1)]
         while len(hist) < self.feedback.min_history:
             # At an episode start there is no past yet: extrapolate backwards along the heading.
             x, y, h = hist[0]
-            step = max(obs.ego.speed, 1.0) * obs.dt_s
             hist.insert(0, (x - step * np.cos(h), y - step * np.sin(h), h))
         return hist
 
-    def act(self, obs: Observation) -> AgentOutput:
-        events: list[str] = []
-        latency: dict[str, float] = {}
+    def obstacles(self, obs: Observation, latency: dict[str, float], events: list[str]):
         t0 = time.perf_counter()
         dets = None
         frame = obs.sensors
@@ -150,20 +142,7 @@ class FullStackAgent:
         run = self.config.run
         steps = int(round(run.forecast_horizon_s / obs.dt_s))
         tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
-        obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s)
-        t2 = time.perf_counter()
-        latency["tracker"] = 1e3 * (t2 - t1)
-        pin = planning_input(obs, obstacles, self._last_control, run.path_ahead_m, run.path_behind_m)
-        t3 = time.perf_counter()
-        result = self.planner.plan(pin)
-        t4 = time.perf_counter()
-        latency["planner"] = 1e3 * (t4 - t3)
-        traj: Trajectory = result.trajectory
-        if self.smoother is not None:
-            traj = self.smoother(traj, obs.ego.speed)
-            latency["smoothing"] = 1e3 * (time.perf_counter() - t4)
-        accel, steer = self.controller.control(pin.ego, traj)
-        self._last_control = (accel, steer)
-        if result.status != PlanStatus.OK:
-            events.append(f"planner:{result.status.value}:{result.stats.reason}")
-        return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, tuple(events))
+        pc = self.config.perception
+        obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability)
+        latency["tracker"] = 1e3 * (time.perf_counter() - t1)
+        return obstacles

@@ -6,6 +6,7 @@ their name (`mpc-gt`) or are documented baselines (`idm`: a privileged rule-base
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass, field
 import numpy as np
@@ -16,6 +17,7 @@ from planner.config import MpcConfig, SmootherConfig
 from planner.smoothing import SmoothingStatus, TrajectorySmoother
 from planner.types import Planner, PlanStatus, Trajectory
 from pipeline.convert import ground_truth_obstacles, planning_input
+from pipeline.tracker import TrackerConfig
 from sims.camera import CameraRigConfig
 from sims.runner import EpisodeInfo
 from sims.types import AgentOutput, Control, Observation, PlannedPath
@@ -40,6 +42,37 @@ class RunConfig:
             raise ValueError("run.path_behind_m must be >= 0")
 
 
+REPO_ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class PerceptionStackConfig:
+    """checkpoint: the FlowAD model (relative paths are from the repository root);
+    score_threshold: detections below are dropped; feedback: feed the executed ego poses to the
+    partition (False: fixed start point and sizes, the ablation); threads: torch CPU threads."""
+
+    checkpoint: str = "checkpoints/flowad/model.pt"
+    score_threshold: float = 0.3
+    feedback: bool = True
+    threads: int = 1
+    max_forecast_modes: int = 2  # most likely motion modes per track handed to the planner
+    min_mode_probability: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score_threshold <= 1.0:
+            raise ValueError("perception.score_threshold must be in [0, 1]")
+        if self.threads < 1:
+            raise ValueError("perception.threads must be >= 1")
+        if self.max_forecast_modes < 1:
+            raise ValueError("perception.max_forecast_modes must be >= 1")
+
+    def checkpoint_path(self):
+        from pathlib import Path
+
+        path = Path(self.checkpoint)
+        return path if path.is_absolute() else REPO_ROOT / path
+
+
 @dataclass(frozen=True)
 class StackConfig:
     """The whole stack's configuration (configs/stack/default.toml).
@@ -56,6 +89,8 @@ class StackConfig:
     camera: CameraRigConfig = field(default_factory=CameraRigConfig)
     mpc: MpcConfig = field(default_factory=MpcConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    perception: PerceptionStackConfig = field(default_factory=PerceptionStackConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
 
 def planned_path(traj: Trajectory) -> PlannedPath:
@@ -63,7 +98,7 @@ def planned_path(traj: Trajectory) -> PlannedPath:
 
 
 class PlannerAgent:
-    """Drives a Planner on obstacles from `obstacle_fn` (ground truth or a tracker)."""
+    """Drives a Planner on the obstacles `obstacles()` provides (ground truth here)."""
 
     def __init__(
         self,
@@ -88,14 +123,16 @@ class PlannerAgent:
         self.planner.reset()
         self._last_control = (0.0, 0.0)
 
-    def obstacles(self, obs: Observation):
+    def obstacles(self, obs: Observation, latency: dict[str, float], events: list[str]):
+        """The obstacles the planner sees: ground truth here; the full stack overrides this
+        with perception + tracking (and records their latency and faults)."""
         return ground_truth_obstacles(obs, self.config.run.obstacle_range_m, self.config.run.forecast_horizon_s)
 
     def act(self, obs: Observation) -> AgentOutput:
         run = self.config.run
         latency: dict[str, float] = {}
-        t0 = time.perf_counter()
-        obstacles = self.obstacles(obs)
+        upstream_events: list[str] = []
+        obstacles = self.obstacles(obs, latency, upstream_events)
         pin = planning_input(obs, obstacles, self._last_control, run.path_ahead_m, run.path_behind_m)
         t1 = time.perf_counter()
         result = self.planner.plan(pin)
@@ -111,11 +148,12 @@ class PlannerAgent:
             # its first steering is the command (pure pursuit on the plan would cut corners).
             steer = float(np.clip(traj.steering[0], -np.pi / 4, np.pi / 4))
         self._last_control = (accel, steer)
-        events = smooth_events + (() if pin.command_feasible else ("command_infeasible",))
+        events = tuple(upstream_events) + smooth_events + (() if pin.command_feasible else ("command_infeasible",))
         if result.status != PlanStatus.OK:
             events = events + (f"planner:{result.status.value}:{result.stats.reason}",)
         elif result.stats.reason:
-            events = events + tuple(f"planner:{part.strip()}" for part in result.stats.reason.split(";"))
+            # Stable event names (numbers out) so the episode record counts kinds of notes.
+            events = events + tuple("planner:" + re.sub(r"\d+(\.\d+)?", "N", part.strip()) for part in result.stats.reason.split(";"))
         return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events)
 
 
@@ -130,11 +168,34 @@ def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: floa
     return result.trajectory, (f"smoothing:{sm.status.value}",)
 
 
-STACK_NAMES = ("idm", "mpc-gt")
+STACK_NAMES = ("idm", "mpc-gt", "full")
 
 
 class UnknownStackError(ValueError):
     pass
+
+
+def build_full_stack(config: StackConfig, name: str = "full"):
+    """Learned perception (shipped checkpoint) + tracker + MPC + smoothing: no ground truth."""
+    import torch
+
+    from perception.inference import FlowADPerception
+    from perception.model import load_checkpoint
+    from pipeline.full_stack import FeedbackConfig, FullStackAgent
+    from planner.mpc import MpcPlanner
+
+    path = config.perception.checkpoint_path()
+    if not path.is_file():
+        raise ValueError(f"perception.checkpoint: no such file {path} (train one with egoflow train, or use a shipped one)")
+    torch.set_num_threads(config.perception.threads)
+    model, _ = load_checkpoint(path)
+    perception = FlowADPerception(model, score_threshold=config.perception.score_threshold)
+    smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
+    return FullStackAgent(name, perception, MpcPlanner(config.mpc, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
+
+
+def full_stack_available(config: StackConfig) -> bool:
+    return config.perception.checkpoint_path().is_file()
 
 
 def validate_stack_name(name: str) -> None:
@@ -151,4 +212,6 @@ def build_stack(name: str, config: StackConfig):
 
         smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
         return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother)
+    if name == "full":
+        return build_full_stack(config)
     raise UnknownStackError(f"unknown stack '{name}' (known: {', '.join(STACK_NAMES)})")

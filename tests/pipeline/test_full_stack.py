@@ -1,0 +1,101 @@
+"""The full stack's plumbing and fault handling on a real (short) closed-loop episode, with a
+scripted perception standing in for the network: empty frames, duplicates, a NaN box and a
+dropped camera frame must not stop the tracker or the planner, and the record says what happened."""
+
+import numpy as np
+
+from perception.inference import Detections
+from pipeline.evaluate import load_stack_config
+from pipeline.full_stack import FeedbackConfig, FullStackAgent, detections_to_world, tracks_to_obstacles
+from pipeline.results import episode_summary
+from pipeline.tracker import Detection, Tracker, TrackerState
+from planner.mpc import MpcPlanner
+from sims.runner import run_episode
+from sims.scenarios import get_scenario
+
+class ScriptedPerception:
+    """Returns a fixed car 30 m ahead in the ego frame, with faults on given frames."""
+
+    def __init__(self):
+        self.calls = 0
+        self.poses = []
+
+    def reset(self):
+        self.calls = 0
+
+    def step(self, images, intrinsics, extrinsics, poses, timestamp):
+        k = self.calls
+        self.calls += 1
+        self.poses.append(poses)
+        if images.shape[0] != 6:
+            raise ValueError(f"images must have shape (6, H, W, 3), got {images.shape}")
+        box = np.array([[30.0, 4.0, 0.75, 5.0, 2.0, 1.5, 0.0, 0.0, 0.0, 0.9]])
+        traj = np.tile(np.array([30.0, 4.0]), (1, 6, 30, 1)) + np.linspace(0, 1, 30)[None, None, :, None]
+        probs = np.full((1, 6), 1 / 6)
+        if 5 <= k < 9:  # perception returns nothing for several frames
+            return Detections(np.zeros((0, 10)), np.zeros((0, 6, 30, 2)), np.zeros((0, 6)), timestamp)
+        if k == 10:  # a duplicate and a NaN box
+            nan = box.copy()
+            nan[0, 0] = np.nan
+            return Detections(np.vstack([box, box + [0.2, 0, 0, 0, 0, 0, 0, 0, 0, -0.1], nan]), np.concatenate([traj, traj, traj]), np.vstack([probs] * 3), timestamp)
+        return Detections(box, traj, probs, timestamp)
+
+def test_full_stack_survives_faults_and_records_them():
+    config = load_stack_config(None, ("mpc.solver.compile_functions=false",))
+    perception = ScriptedPerception()
+    agent = FullStackAgent("full", perception, MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
+    render = agent.sensor_fn
+
+    def dropping_sensor(world, road):
+        frame = render(world, road)
+        if world.step == 12:  # a dropped camera: one view missing
+
+            return replace(frame, images=frame.images[:5]) if False else _FrameMissingCamera(frame)
+        return frame
+
+    record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=dropping_sensor, max_steps=16)
+    assert len(record.frames) == 16
+    summary = episode_summary(record)
+    events = summary["events"]
+    assert any(k.startswith("tracker:dropped_non_finite_detections") for k in events)
+    assert "tracker:suppressed_duplicate_detection" in events
+    assert "tracker:no_detections" in events
+    assert any(k.startswith("perception_skipped") for k in events)
+    assert all(np.isfinite([f.control.acceleration, f.control.steering]).all() for f in record.frames)
+    # The executed poses (not the plan) reach the perception, oldest first, >= 3 of them.
+    last = perception.poses[-1]
+    assert len(last) >= 3 and np.allclose(last[-1][:2], [record.frames[-1].ego.x, record.frames[-1].ego.y])
+    assert set(summary["latency_ms"]) >= {"perception", "tracker", "planner", "smoothing", "total"}
+
+class _FrameMissingCamera:
+    """A sensor frame whose image stack lost one camera."""
+
+    def __init__(self, frame):
+        self.images = frame.images[:5]
+        self.intrinsics = frame.intrinsics
+        self.extrinsics = frame.extrinsics
+        self.timestamp_s = frame.timestamp_s
+
+def test_no_feedback_gives_a_straight_history():
+    config = load_stack_config(None, ("mpc.solver.compile_functions=false",))
+    perception = ScriptedPerception()
+    agent = FullStackAgent("full", perception, MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(False))
+    run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=4)
+    poses = np.array(perception.poses[-1])
+    assert np.allclose(poses[:, 2], poses[-1, 2])  # constant heading: collinear, sizes unchanged
+
+def test_detection_conversion_round_trip():
+    class Ego:
+        x, y, heading = 10.0, 5.0, np.pi / 2  # facing +y (the right)
+
+    dets = Detections(np.array([[10.0, 0.0, 0.75, 5, 2, 1.5, 0.0, 3.0, 0.0, 0.8]]), np.zeros((1, 6, 30, 2)), np.full((1, 6), 1 / 6), 0.0)
+    (d,) = detections_to_world(dets, Ego())
+    assert np.allclose([d.x, d.y], [10.0, 15.0]) and np.allclose([d.vx, d.vy], [0.0, 3.0], atol=1e-9)
+    state, _ = Tracker().step(TrackerState(), [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
+    state, _ = Tracker().step(state, [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
+    obstacles = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2)
+    assert len(obstacles) == 2
+    seen = next(o for o in obstacles if abs(o.x - 10.0) < 1.0)
+    plain = next(o for o in obstacles if abs(o.x - 50.0) < 1.0)
+    assert len(seen.forecasts) == 2 and abs(sum(f.probability for f in seen.forecasts) - 1) < 1e-9
+    assert len(plain.forecasts) == 1  # no detection forecast: constant velocity

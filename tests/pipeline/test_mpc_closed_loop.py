@@ -1,0 +1,50 @@
+"""Swapping the MPC's cost set changes closed-loop behaviour as it should: the same seeded
+highway episode (with a lane-change command) driven by `mpc-gt` with the comfortable cost set
+has lower jerk than with the assertive one, and the run is reproducible (same seed, same
+motion: the planner's time budget is reported, not enforced, by default)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.evaluate import load_stack_config
+from pipeline.stacks import build_stack
+from sims.metrics import comfort_signals
+from sims.runner import run_episode
+from sims.scenarios import get_scenario
+
+STEPS = 70  # 7 s: the first lane-change command comes at 3-5 s
+
+
+def _run(costs: str):
+    # Interpreted CasADi functions: no 5-20 s C compile on a fresh machine.
+    cfg = load_stack_config(None, (f"planner_costs={costs}", "mpc.solver.compile_functions=false"))
+    record = run_episode(get_scenario("highway"), build_stack("mpc-gt", cfg), seed=0, max_steps=STEPS)
+    speed = np.array([f.ego.speed for f in record.frames])
+    heading = np.array([f.ego.heading for f in record.frames])
+    sig = comfort_signals(speed, heading, record.dt_s)
+    statuses = [f.status for f in record.frames]
+    return record, sig, statuses
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {name: _run(name) for name in ("comfortable", "assertive")}
+
+
+def test_comfortable_cost_set_gives_lower_jerk(runs):
+    rms = {name: float(np.sqrt(np.mean(sig["lon_jerk"] ** 2))) for name, (_, sig, _) in runs.items()}
+    peak_acc = {name: float(np.max(np.abs(sig["lon_accel"]))) for name, (_, sig, _) in runs.items()}
+    assert rms["comfortable"] < rms["assertive"], (rms, peak_acc)
+    for name, (record, _, statuses) in runs.items():
+        assert not record.crashed, name
+        assert statuses.count("ok") >= 0.9 * len(statuses), (name, statuses)  # fallbacks stay rare
+
+
+def test_same_seed_same_motion(runs):
+    record, _, _ = runs["comfortable"]
+    again, _, _ = _run("comfortable")
+    a = np.array([[f.ego.x, f.ego.y, f.ego.speed] for f in record.frames])
+    b = np.array([[f.ego.x, f.ego.y, f.ego.speed] for f in again.frames])
+    np.testing.assert_array_equal(a, b)
