@@ -74,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     ol.add_argument("--seed", type=int, default=0, help="the training seed (selects its held-out episodes)")
     ol.add_argument("--threads", type=int, default=2)
 
+    cmp_ = sub.add_parser("compare", help="side-by-side tables and plots of evaluate folders")
+    cmp_.add_argument("folders", nargs="+", type=Path)
+    cmp_.add_argument("--out", required=True, type=Path)
+
     bench = sub.add_parser("bench", help="performance suite: bench.json and bench.md")
     bench.add_argument("--out", type=Path, default=Path("results/bench"))
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
@@ -167,6 +171,15 @@ def _open_loop(args) -> int:
     return 0
 
 
+def _compare(args) -> int:
+    from pipeline.compare import markdown, run_compare
+
+    comp = run_compare(list(args.folders), args.out)
+    print(markdown(comp))
+    print(f"comparison: {args.out / 'comparison.html'}")
+    return 0
+
+
 def _bench(args) -> int:
     from pipeline.bench import markdown, run_bench
 
@@ -187,7 +200,7 @@ def _scenarios(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "train": _train, "open-loop": _open_loop, "scenarios": _scenarios}
+    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "train": _train, "open-loop": _open_loop, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)
     except (ValueError, FileNotFoundError, KeyError) as exc:
