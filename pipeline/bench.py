@@ -45,6 +45,10 @@ def run_bench(out: Path, quick: bool = False) -> dict:
 
     cam = run_camera_bench(n_frames=50 if quick else 200)
     result["camera"] = {"render_median_ms": cam["render_median_ms"], "render_p95_ms": cam["render_p95_ms"]}
+    from benchmarks.tracker_bench import run_smoothing_bench, run_tracker_bench
+
+    result["tracker"] = run_tracker_bench(frames=100 if quick else 300)
+    result["smoothing"] = run_smoothing_bench(50 if quick else 300)
     from benchmarks.perception_bench import run_perception_bench
 
     perc = run_perception_bench(20 if quick else 50)

@@ -179,19 +179,17 @@ class Tracker:
         # Association: Hungarian on centre distance (or Mahalanobis), gated.
         matches: list[tuple[int, int]] = []
         if predicted and dets:
-            cost = np.full((len(predicted), len(dets)), 1e6)
-            for i, tr in enumerate(predicted):
-                for j, d in enumerate(dets):
-                    delta = np.array([d.x, d.y]) - tr.state[:2]
-                    if cfg.use_mahalanobis:
-                        S = tr.covariance[:2, :2] + R[:2, :2]
-                        m2 = float(delta @ np.linalg.solve(S, delta))
-                        if m2 <= cfg.mahalanobis_gate:
-                            cost[i, j] = m2
-                    else:
-                        dist = float(np.hypot(*delta))
-                        if dist <= cfg.gate_m:
-                            cost[i, j] = dist
+            track_xy = np.array([tr.state[:2] for tr in predicted])  # (T, 2)
+            det_xy = np.array([[d.x, d.y] for d in dets])  # (D, 2)
+            delta = det_xy[None, :, :] - track_xy[:, None, :]  # (T, D, 2)
+            if cfg.use_mahalanobis:
+                S_inv = np.linalg.inv(np.array([tr.covariance[:2, :2] + R[:2, :2] for tr in predicted]))  # (T, 2, 2)
+                score = np.einsum("tdi,tij,tdj->td", delta, S_inv, delta)
+                gate = cfg.mahalanobis_gate
+            else:
+                score = np.linalg.norm(delta, axis=-1)
+                gate = cfg.gate_m
+            cost = np.where(score <= gate, score, 1e6)
             rows, cols = linear_sum_assignment(cost)
             matches = [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < 1e6]
         matched_tracks = {i for i, _ in matches}
