@@ -7,7 +7,13 @@ machine load affects both alike. Both evaluate the objective and the constraint 
 with the same CasADi functions on the same parameters (planner.mpc.build_problem depends on
 the input only), so the objectives are comparable.
 
-Run directly for synthetic problems: `python -m benchmarks.mpc_bench [--steps N] [--seed S]`.
+Problems recorded from closed-loop runs (the real suite, mpc-gt driving):
+`record_closed_loop_problems(scenarios, seeds, steps)`; `save_problems` / `load_problems`
+pickle them so a bench can replay the same problems later.
+
+Run directly: `python -m benchmarks.mpc_bench` (synthetic problems, `--steps N --seed S`), or
+`python -m benchmarks.mpc_bench --record highway,merge --seeds 0,1 --steps 100
+[--save-problems P.pkl]`, or `--problems P.pkl` to replay a saved recording.
 """
 
 from __future__ import annotations
@@ -15,8 +21,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import pickle
 import sys
 import time
+from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -32,6 +41,59 @@ def synthetic_problems(n_steps: int = 150, seed: int = 0, n_vehicles: int = 8, c
     cfg = config if config is not None else MpcConfig()
     cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, name="sqp_osqp"))
     return record_sequence(n_steps, seed=seed, n_vehicles=n_vehicles, planner=MpcPlanner(cfg))
+
+
+class RecordingPlanner:
+    """Wraps a Planner and keeps every PlanningInput it is asked to plan (in order)."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.problems: list[PlanningInput] = []
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def plan(self, planning_input: PlanningInput):
+        self.problems.append(planning_input)
+        return self.inner.plan(planning_input)
+
+
+def record_closed_loop_problems(scenarios: Iterable[str], seeds: Iterable[int], steps: int,
+                                stack_config=None, sets: tuple[str, ...] = ()) -> list[PlanningInput]:
+    """PlanningInputs of closed-loop `mpc-gt` episodes (ground-truth obstacles, constant-velocity
+    forecasts), the first `steps` frames of each (scenario, seed), in episode order. Each
+    episode starts at time 0, so a replaying planner cold-starts at every episode boundary.
+    stack_config: a pipeline StackConfig (default: configs/stack/default.toml with `sets`)."""
+    from pipeline.evaluate import load_stack_config
+    from pipeline.stacks import build_stack
+    from sims.runner import run_episode
+    from sims.scenarios import get_scenario
+
+    cfg = stack_config if stack_config is not None else load_stack_config(None, tuple(sets))
+    out: list[PlanningInput] = []
+    for name in scenarios:
+        for seed in seeds:
+            agent = build_stack("mpc-gt", cfg)
+            rec = RecordingPlanner(agent.planner)
+            agent.planner = rec
+            run_episode(get_scenario(name), agent, int(seed), max_steps=steps)
+            out.extend(rec.problems)
+    return out
+
+
+def save_problems(path: str | Path, problems: list[PlanningInput]) -> None:
+    """Pickle a list of PlanningInputs (planner types only: numpy arrays and dataclasses)."""
+    with open(path, "wb") as fh:
+        pickle.dump(list(problems), fh, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def load_problems(path: str | Path) -> list[PlanningInput]:
+    with open(path, "rb") as fh:
+        problems = pickle.load(fh)
+    if not isinstance(problems, list) or not all(isinstance(p, PlanningInput) for p in problems):
+        raise ValueError(f"{path}: not a pickled list of PlanningInput")
+    return problems
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -108,10 +170,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", default=None, help="planner TOML (default: built-in defaults)")
     ap.add_argument("--out", default=None, help="write the result JSON here")
+    ap.add_argument("--record", default=None, help="comma-separated scenarios: record closed-loop mpc-gt problems")
+    ap.add_argument("--seeds", default="0", help="comma-separated seeds for --record")
+    ap.add_argument("--save-problems", default=None, help="pickle the problems here")
+    ap.add_argument("--problems", default=None, help="replay problems pickled by --save-problems")
     args = ap.parse_args(argv)
-    cfg = MpcConfig.from_toml(args.config) if args.config else MpcConfig()
-    problems = synthetic_problems(args.steps, args.seed, config=cfg)
+    if args.record or args.problems:
+        from pipeline.evaluate import load_stack_config
+
+        stack_cfg = load_stack_config(None, ())
+        cfg = MpcConfig.from_toml(args.config) if args.config else stack_cfg.mpc
+        if args.problems:
+            problems = load_problems(args.problems)
+        else:
+            problems = record_closed_loop_problems(args.record.split(","), [int(s) for s in args.seeds.split(",")],
+                                                   args.steps, stack_cfg)
+        source = args.problems or f"closed loop: {args.record} seeds {args.seeds}, {args.steps} steps each"
+    else:
+        cfg = MpcConfig.from_toml(args.config) if args.config else MpcConfig()
+        problems = synthetic_problems(args.steps, args.seed, config=cfg)
+        source = f"synthetic: {args.steps} steps, seed {args.seed}"
+    if args.save_problems:
+        save_problems(args.save_problems, problems)
     result = run_mpc_bench(problems, cfg)
+    result["source"] = source
     text = json.dumps(result, indent=2)
     if args.out:
         with open(args.out, "w") as fh:

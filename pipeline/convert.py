@@ -49,12 +49,35 @@ def ground_truth_obstacles(obs: Observation, range_m: float, horizon_s: float) -
     return tuple(constant_velocity_obstacle(v, horizon_s, obs.dt_s) for v in near)
 
 
+def _on_route_lane(road: RoadMap, route, current, ego: VehicleState):
+    """The route lane the ego is on, when the simulator's closest lane is on another road
+    segment (e.g. a roundabout ring segment beside the entry lane); else `current`.
+
+    Why: RoadMap.reference_lane, given a current lane off the route and not beside it, returns
+    a path that continues with the route from its start (behind the ego): the MPC then turned
+    the ego around in the roundabout (measured)."""
+    if current in route or any((r[0], r[1]) == (current[0], current[1]) for r in route):
+        return current
+    best, best_r = current, np.inf
+    for lane_idx in route:
+        if not road.has_lane(lane_idx):
+            continue
+        lane = road.lane(lane_idx)
+        s, r = lane.local_coordinates(ego.position)
+        dh = abs((lane.heading_at(min(max(s, 0.0), lane.length)) - ego.heading + np.pi) % (2 * np.pi) - np.pi)
+        # A little past either end counts: between a junction's lanes the ego is on neither.
+        if -5.0 <= s <= lane.length + 5.0 and abs(r) <= 0.5 * lane.width_at(0.0) + 1.5 and dh < 0.8 and abs(r) < best_r:
+            best, best_r = lane_idx, abs(r)
+    return best
+
+
 def lane_context(obs: Observation, ahead_m: float, behind_m: float):
     """(reference, current, left, right, feasible) lane paths for the active command."""
     road: RoadMap = obs.road
     ego = obs.ego
     current = ego.lane_index if ego.lane_index is not None else road.closest_lane(ego.position, ego.heading)
     route = obs.command.route
+    current = _on_route_lane(road, route, current, ego)
     feasible = all(road.has_lane(lane) for lane in route[:1])
     if feasible:
         ref_lane, then = road.reference_lane(current, route)

@@ -162,6 +162,9 @@ def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: floa
     smoother would soften an emergency stop to the comfort limits."""
     if smoother is None or result.status in (PlanStatus.FALLBACK_BRAKE, PlanStatus.INVALID_INPUT):
         return result.trajectory, ()
+    if float(np.min(result.trajectory.acceleration[:11])) < smoother.config.accel_min_mps2 - 0.5:
+        # The plan brakes harder than comfort allows within 1 s: an emergency, not to be softened.
+        return result.trajectory, ("smoothing:bypassed (emergency braking)",)
     sm = smoother.smooth(result.trajectory, current_accel)
     if sm.status in (SmoothingStatus.OK, SmoothingStatus.LIMITED):
         return sm.trajectory, ()

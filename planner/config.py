@@ -78,8 +78,9 @@ class ClearanceConfig:
 
     Each obstacle-forecast pair gets a keep-out superellipse (exponent 4) around its predicted
     centre, aligned with its heading, that contains the Minkowski sum of both boxes
-    (semi-axes 2**0.25 x the sums of half-sizes) plus margins: margin_long_m + headway_s x ego speed [m] along, margin_lat_m
-    [m] across. max_slots: how many obstacle-forecast pairs the QP has room for (a fixed
+    (semi-axes 2**0.25 x the sums of half-sizes) plus margins: margin_long_m [m] at both ends, and a
+    headway on the end facing the ego: headway_s x ego speed [m] behind a car ahead of the ego,
+    headway_s / 2 x its speed in front of a car behind it; margin_lat_m [m] across. max_slots: how many obstacle-forecast pairs the QP has room for (a fixed
     sparsity pattern needs a fixed number); range_m [m]: pairs farther than this from the
     nominal ego motion at every step are ignored. edge_margin_m [m]: distance kept from the road
     edge by the ego's side.
@@ -106,7 +107,11 @@ class SolverConfig:
 
     name: "sqp_osqp" (default) or "ipopt" (the reference). sqp_iterations: most SQP
     iterations per plan; sqp_tol: stop when the step's largest entry is below this.
-    time_budget_ms [ms]: a solve that takes longer is discarded (fallback).
+    time_budget_ms [ms]: with enforce_time_budget, a solve that takes longer is discarded
+    (fallback) and the SQP stops iterating once over it; without (the default), the work per
+    plan is bounded deterministically by sqp_iterations x osqp_max_iter, an overrun is reported
+    in the stats ("over the time budget (not enforced)") and the plan is used, so the same seed
+    gives the same closed-loop run however loaded the machine is.
     osqp_*: OSQP's tolerances and iteration cap. ipopt_tol / ipopt_max_iter: IPOPT's.
     max_violation: a solution whose largest constraint violation exceeds this is rejected.
     compile_functions: compile the SQP's CasADi functions to C (cached on disk by source hash,
@@ -117,9 +122,10 @@ class SolverConfig:
     sqp_iterations: int = 4
     sqp_tol: float = 1e-3
     time_budget_ms: float = 100.0
+    enforce_time_budget: bool = False
     osqp_eps_abs: float = 1e-4
     osqp_eps_rel: float = 1e-4
-    osqp_max_iter: int = 1000
+    osqp_max_iter: int = 300
     ipopt_tol: float = 1e-7
     ipopt_max_iter: int = 200
     max_violation: float = 1e-2
@@ -131,6 +137,8 @@ class SolverConfig:
         for n in ("sqp_iterations", "osqp_max_iter", "ipopt_max_iter"):
             v = getattr(self, n)
             _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, p + n, f"must be an int >= 1; got {v!r}")
+        _check(isinstance(self.enforce_time_budget, bool), p + "enforce_time_budget",
+               f"must be true or false; got {self.enforce_time_budget!r}")
         _check(isinstance(self.compile_functions, bool), p + "compile_functions", f"must be true or false; got {self.compile_functions!r}")
         _positive(self, "sqp_tol", "time_budget_ms", "osqp_eps_abs", "osqp_eps_rel", "ipopt_tol", "max_violation", prefix=p)
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -48,6 +49,7 @@ from planner.costs import ACC, PSI, STEER, V, SymbolicProblem, get_cost_term
 from planner.numeric import Evaluator, compile_function
 from planner.types import (
     EgoState,
+    Forecast,
     LanePath,
     Obstacle,
     PlanningInput,
@@ -111,6 +113,7 @@ class ProblemData:
     slot_xy: np.ndarray
     slot_heading: np.ndarray
     notes: tuple[str, ...] = ()
+    lane_width_m: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -323,6 +326,13 @@ class MpcNlp:
         sl = self.param_slices
         ubg[self._edge_right_rows] = data.p[sl["edge_right"]]
         lbg[self._edge_left_rows] = -data.p[sl["edge_left"]]
+        # Empty obstacle slots (parked far away): no constraint at all. Their rows have tiny
+        # gradients and right-hand sides ~ -1e5 that OSQP's equilibration blows up; leaving
+        # them finite cost ADMM iterations (measured: 'maximum iterations reached').
+        used = len(data.slot_keys)
+        if used < self.m:
+            rows = self.ig_obs + self.m * np.arange(self.n)[:, None] + np.arange(used, self.m)[None, :]
+            lbg[rows.ravel()] = -np.inf
         lbx, ubx = self._lbx_const.copy(), self._ubx_const.copy()
         lbx[:NX] = ubx[:NX] = data.x0
         return lbg, ubg, lbx, ubx
@@ -352,31 +362,41 @@ class MpcNlp:
         return X, U
 
     def project(self, U: np.ndarray, data: ProblemData) -> np.ndarray:
-        """A primal point from inputs U (N, 2): clipped to their bounds (and so that speed stays
-        in [0, v_max]), rolled out exactly from x0, slacks set to the smallest feasible values.
-        The result satisfies dynamics, bounds and soft constraints exactly; only rate limits
-        can be off (by the QP tolerance)."""
+        """A primal point from inputs U (N, 2): clipped, in order, to the rate limits (from
+        u_prev), their bounds and so that speed stays in [0, v_max], rolled out exactly from x0,
+        slacks set to the smallest feasible values. The result satisfies dynamics, bounds, rate
+        limits and soft constraints exactly (a rate limit can only give way to `v >= 0` when a
+        car is braking hard near standstill)."""
         cfg, lim = self.config, self.config.limits
         dt, half_l = cfg.dt_s, 0.5 * cfg.wheelbase_m
         U = np.array(U, dtype=float)
-        U[:, ACC] = np.clip(U[:, ACC], lim.accel_min_mps2, lim.accel_max_mps2)
-        U[:, STEER] = np.clip(U[:, STEER], -lim.steer_max_rad, lim.steer_max_rad)
         # Plain floats: a numpy-per-step rollout costs ~10x more at this size.
-        beta = np.arctan(0.5 * np.tan(U[:, STEER])).tolist()
         acc = U[:, ACC].tolist()
+        steer = U[:, STEER].tolist()
         x, y, psi, v = (float(c) for c in data.x0)
         X = [x, y, psi, v]
         vmax = lim.speed_max_mps
+        da, dd = lim.jerk_max_mps3 * dt, lim.steer_rate_max_radps * dt
+        a_prev, d_prev = float(data.u_prev[0]), float(data.u_prev[1])
         for k in range(self.n):
-            a = min(max(acc[k], -v / dt), (vmax - v) / dt)
-            acc[k] = a
-            b = beta[k]
+            # Rate limits first, then the boxes (the boxes win where they conflict, as the
+            # box always holds u_prev, both can hold together), then speed in [0, v_max].
+            # ... and no harder braking than the jerk limit can ease off before standstill
+            # (a >= -sqrt(2 j v)), else `v >= 0` below would force a jump in a.
+            a_env = -0.9 * math.sqrt(2.0 * lim.jerk_max_mps3 * max(v, 0.0))
+            a = min(max(acc[k], a_prev - da, lim.accel_min_mps2, a_env), a_prev + da, lim.accel_max_mps2)
+            d = min(max(steer[k], d_prev - dd, -lim.steer_max_rad), d_prev + dd, lim.steer_max_rad)
+            a = min(max(a, -v / dt), (vmax - v) / dt)
+            acc[k], steer[k] = a, d
+            a_prev, d_prev = a, d
+            b = math.atan(0.5 * math.tan(d))
             x += v * math.cos(psi + b) * dt
             y += v * math.sin(psi + b) * dt
             psi += v * math.sin(b) / half_l * dt
             v = min(max(v + a * dt, 0.0), vmax)  # the clamp only absorbs rounding
             X += (x, y, psi, v)
         U[:, ACC] = acc
+        U[:, STEER] = steer
         w = np.concatenate([X, U.ravel(), np.zeros(self.nw - self.iso)])
         g = self.g_fun(w, data.p)[0]
         h = g[self.ig_obs: self.ig_edge]
@@ -386,9 +406,11 @@ class MpcNlp:
         w[self.ise:] = np.maximum(0.0, np.maximum(lat - data.p[sl["edge_right"]], -data.p[sl["edge_left"]] - lat))
         return w
 
-    def tracking_guess(self, data: ProblemData) -> np.ndarray:
+    def tracking_guess(self, data: ProblemData, lateral_offset_m: float = 0.0) -> np.ndarray:
         """Inputs (N, 2) of a simple rate-limited tracker of the reference (Stanley-style
         steering, proportional speed control), ignoring obstacles: the cold-start guess.
+        lateral_offset_m [m, + = right]: track a line parallel to the reference instead (the
+        escape guesses of `MpcPlanner`).
         Zero inputs would leave a car that starts off-centre or askew far from the optimum,
         and OSQP then needs thousands of ADMM iterations for the first QP (measured)."""
         cfg, lim = self.config, self.config.limits
@@ -396,6 +418,8 @@ class MpcNlp:
         sl = self.param_slices
         ref = data.p[sl["ref_xy"]].reshape(self.n + 1, 2)
         th = data.p[sl["ref_heading"]]
+        if lateral_offset_m:
+            ref = ref + lateral_offset_m * np.stack([-np.sin(th), np.cos(th)], axis=-1)
         v_tgt = data.p[sl["v_target"]]
         x, y, psi, v = (float(c) for c in data.x0)
         a_prev, d_prev = float(data.u_prev[0]), float(data.u_prev[1])
@@ -460,6 +484,115 @@ def _sanitize_lane(lane: LanePath) -> bool:
     return bool(np.all(np.isfinite(lane.points)) and np.all(np.isfinite(lane.headings)) and np.all(np.isfinite(lane.s)))
 
 
+def _follow_speed(inp: PlanningInput, reference: LanePath, s0: float, v0: float, cl, horizon_s: float) -> tuple[float, int | None]:
+    """Speed target [m/s] that settles behind the nearest car ahead in the reference lane at the
+    headway gap the keep-out asks for, and that car's id (inf, None when there is none).
+
+    v = v_lead + (gap - gap_wanted) / horizon_s, with the leader's position at the end of its
+    first forecast: without it the only longitudinal cue is the keep-out, whose linearisation
+    beside a car points sideways, so during a lane change the ego hovered beside the gap's
+    leader instead of dropping back behind it (measured: command never complied with)."""
+    best, best_gap, v_best = None, float("inf"), float("inf")
+    for ob in inp.obstacles:
+        if not ob.forecasts or ob.speed < 0.0:
+            continue
+        fc = ob.forecasts[0]
+        pts = np.vstack([[ob.x, ob.y], fc.positions[-1:]])
+        if not np.all(np.isfinite(pts)):
+            continue
+        s_ob, lat_ob, width = reference.project_many(pts)
+        if s_ob[0] <= s0 or abs(lat_ob[0]) > 0.5 * width[0] + 0.5 or abs(lat_ob[1]) > 0.5 * width[1] + 0.5:
+            continue
+        _, ref_h = reference.sample(np.array([s_ob[0]]))
+        if abs((ob.heading - ref_h[0] + np.pi) % (2 * np.pi) - np.pi) > 0.5:
+            continue  # crossing or oncoming: the keep-out handles it
+        gap = s_ob[0] - s0
+        if gap < best_gap:
+            t_fc = fc.dt_s * fc.positions.shape[0]
+            v_lead = max((s_ob[1] - s_ob[0]) / max(t_fc, 1e-6), 0.0)
+            wanted = _SUPER * 0.5 * (ob.length + inp.ego.length) + 2.0 * cl.margin_long_m + cl.headway_s * v0
+            best, best_gap, v_best = ob.obstacle_id, gap, max(v_lead + (gap - wanted) / horizon_s, 0.0)
+    return v_best, best
+
+
+CURVE_LAT_ACCEL_MPS2 = 2.5  # [m/s^2] lateral acceleration the speed target allows on curves
+CURVE_DECEL_MPS2 = 2.0  # [m/s^2] the speed target slows down for a curve ahead at this
+CURVE_LOOKAHEAD_M = 80.0  # [m]
+
+
+def _curve_speed_profile(reference: LanePath, s0: float) -> tuple[np.ndarray, np.ndarray]:
+    """(arc lengths [m], speed caps [m/s]) from s0 to CURVE_LOOKAHEAD_M ahead: v^2 kappa <=
+    CURVE_LAT_ACCEL_MPS2, reached from farther ahead by decelerating at CURVE_DECEL_MPS2.
+
+    Why: a speed target blind to the curve sent the ego into a 90-degree junction turn at
+    10 m/s; the plan then swung wide (0.6 m the wrong way before the turn, measured) and the
+    turn failed."""
+    s_q = s0 + np.arange(0.0, CURVE_LOOKAHEAD_M + 1e-9, 1.0)
+    _, h = reference.sample(s_q)
+    h = np.unwrap(h)
+    # Curvature over a 5 m window (the samples are 2 m apart; a finer window is noise).
+    kappa = np.abs(np.gradient(h, s_q))
+    kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")
+    with np.errstate(divide="ignore"):
+        v = np.sqrt(CURVE_LAT_ACCEL_MPS2 / np.maximum(kappa, 1e-9))
+    v = np.minimum(v, 100.0)
+    for i in range(v.size - 2, -1, -1):  # backward pass: slow down in time for what comes
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * CURVE_DECEL_MPS2 * (s_q[i + 1] - s_q[i])))
+    return s_q, v
+
+
+VIRTUAL_STOP_ID = -1  # obstacle id of the virtual standing car at a yield point
+YIELD_LOOKAHEAD_S = 5.0  # [s] constant-velocity look-ahead for crossing conflicts
+YIELD_BUFFER_S = 2.0  # [s] the ego passes a conflict point this long before or after a car
+YIELD_DECEL_MPS2 = 1.5  # [m/s^2] the speed target lets the ego stop before the conflict at this
+YIELD_COMMIT_DECEL_MPS2 = 4.0  # [m/s^2] yield while a stop at this is still possible, else go on
+
+
+def _yield_speed(inp: PlanningInput, reference: LanePath, s0: float, v0: float) -> tuple[float, float | None]:
+    """(speed target [m/s], arc length [m] of the conflict point or None): the target stops
+    the ego before the point where a crossing car's path
+    (constant velocity, YIELD_LOOKAHEAD_S) meets the reference path, when both would be there
+    within YIELD_BUFFER_S of each other; inf when there is no such conflict, or when the ego
+    can no longer stop before it at YIELD_COMMIT_DECEL_MPS2 (it then goes on: braking in the
+    junction is worse, measured). Cars driving along the reference are `_follow_speed`'s.
+
+    Why: the 3 s keep-outs alone see a crossing car only once the ego is in the junction, and
+    the ego then braked in the crossing car's path (measured: crashes at every intersection)."""
+    ego = inp.ego
+    s_pts = s0 + np.arange(-2.0, 60.0, 1.0)
+    ref_xy, ref_h = reference.sample(s_pts)
+    t = np.arange(0.0, YIELD_LOOKAHEAD_S + 1e-9, 0.25)
+    best, best_s = float("inf"), None
+    for ob in inp.obstacles:
+        if ob.speed < 0.5:
+            continue
+        pos = np.stack([ob.x + ob.vx * t, ob.y + ob.vy * t], axis=-1)  # (T, 2)
+        d = np.hypot(pos[:, None, 0] - ref_xy[None, :, 0], pos[:, None, 1] - ref_xy[None, :, 1])  # (T, S)
+        reach = 0.5 * (ob.width + ego.width) + 0.5
+        hit = np.argwhere(d < reach)
+        if hit.size == 0:
+            continue
+        ti, si = hit[0]
+        dh = abs((ob.heading - ref_h[si] + np.pi) % (2 * np.pi) - np.pi)
+        if dh < 0.5:
+            continue  # along the lane: a leader (or a follower), not crossing traffic
+        s_c = s_pts[si] - s0  # [m] ahead of the ego
+        t_c = t[ti]
+        t_clear = t_c + (ob.length + ego.width + 1.0) / ob.speed  # the car has crossed
+        v_ref = max(v0, 2.0)
+        t_in = max(s_c - 0.5 * ego.length, 0.0) / v_ref
+        t_out = (s_c + 0.5 * ego.length + ob.width) / v_ref
+        if t_c > t_out + YIELD_BUFFER_S or t_clear < t_in - YIELD_BUFFER_S:
+            continue  # no overlap in time
+        stop_at = s_c - (0.5 * ego.length + 0.5 * ob.width + 2.0)
+        if v0 * v0 > 2.0 * YIELD_COMMIT_DECEL_MPS2 * max(stop_at, 0.0) + 1.0:
+            continue  # too late to stop before it: committed
+        v_stop = math.sqrt(2.0 * YIELD_DECEL_MPS2 * max(stop_at, 0.0))
+        if v_stop < best:
+            best, best_s = v_stop, s0 + s_c
+    return best, best_s
+
+
 def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> ProblemData:
     """The parameters of the NLP for one input (pure function of the input and the config).
 
@@ -479,21 +612,49 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     x0 = np.array([ego.x, ego.y, ego.heading, v0])
     # The last applied inputs, clipped into the configured box: otherwise a tighter config
     # than the simulator's range would make the first rate constraint infeasible.
-    u_prev = np.array([np.clip(ego.acceleration, lim.accel_min_mps2, lim.accel_max_mps2),
-                       np.clip(ego.steering, -lim.steer_max_rad, lim.steer_max_rad)])
+    a_prev = float(np.clip(ego.acceleration, lim.accel_min_mps2, lim.accel_max_mps2))
+    # A car decelerating at a_prev < 0 can only ease off at the jerk limit, losing a^2 / (2 j)
+    # of speed meanwhile: more than v0 makes `v >= 0` infeasible (measured after a braking
+    # fallback near standstill: OSQP 'primal infeasible' every frame). The simulator holds a
+    # car at 0 anyway, so the deceleration it can still have is capped at sqrt(2 j v0).
+    a_floor = -0.9 * math.sqrt(2.0 * lim.jerk_max_mps3 * v0)
+    if a_prev < a_floor:
+        notes.append("last deceleration capped (near standstill)")
+        a_prev = a_floor
+    u_prev = np.array([a_prev, np.clip(ego.steering, -lim.steer_max_rad, lim.steer_max_rad)])
 
     s0, lat0, _ = reference.project(x0[:2])
     cruise = min(cfg.cruise_speed_mps, lim.speed_max_mps)
     k_dt = dt * np.arange(n + 1)
     # Target speeds first along a constant-speed guess, then along the nominal motion itself.
+    curve_s, curve_v = _curve_speed_profile(reference, s0)
     v_tgt = np.minimum(cruise, reference.value_at("speed_limit_mps", s0 + v0 * k_dt))
+    v_tgt = np.minimum(v_tgt, np.interp(s0 + v0 * k_dt, curve_s, curve_v))
+    v_follow, leader = _follow_speed(inp, reference, s0, v0, cl, n * dt)
+    v_yield, s_conflict = _yield_speed(inp, reference, s0, v0)
+    obstacles = tuple(inp.obstacles)
+    if v_yield < v_follow:
+        v_follow = v_yield
+        notes.append("yielding to crossing traffic")
+    if s_conflict is not None:
+        # A speed target alone is tracked too lazily (measured: -0.8 m/s^2 while the plan asked
+        # to stop, then too late to stop): a standing virtual car at the conflict point makes
+        # the keep-out stop the ego before it, at the headway gap.
+        (cx, cy), = reference.sample(np.array([s_conflict]))[0]
+        ch = float(reference.sample(np.array([s_conflict]))[1][0])
+        fc = Forecast(np.tile([cx, cy], (n, 1)), np.full(n, ch), 1.0, dt)
+        obstacles = obstacles + (Obstacle(VIRTUAL_STOP_ID, float(cx), float(cy), ch, 2.0, 3.0, 0.0, 0.0, (fc,)),)
+    if v_follow < float(np.max(v_tgt)):
+        v_tgt = np.minimum(v_tgt, v_follow)
+        notes.append("speed target lowered behind a car ahead")
     v_nom_l = [v0]
     for k in range(n):  # plain floats: 30 steps
         vk = v_nom_l[-1]
         v_nom_l.append(vk + min(max(float(v_tgt[k]) - vk, -2.0 * dt), 1.5 * dt))
     v_nom = np.array(v_nom_l)
     s_nom = s0 + np.concatenate([[0.0], np.cumsum(v_nom[:-1] * dt)])
-    v_tgt = np.minimum(cruise, reference.value_at("speed_limit_mps", s_nom))
+    v_tgt = np.minimum(np.minimum(cruise, reference.value_at("speed_limit_mps", s_nom)), v_follow)
+    v_tgt = np.minimum(v_tgt, np.interp(s_nom, curve_s, curve_v))
     ref_xy, ref_heading = reference.sample(s_nom)
     # Headings near the ego's, so heading errors are small angles, not 2 pi jumps.
     ref_heading = ref_heading + 2 * np.pi * np.round((ego.heading - ref_heading) / (2 * np.pi))
@@ -508,7 +669,7 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     nominal_xy = ref_xy + (lat0 * fade)[:, None] * normal
 
     candidates = []
-    for ob in inp.obstacles:
+    for ob in obstacles:
         half_long = 0.5 * (ob.length + ego.length)
         half_lat = 0.5 * (ob.width + ego.width)
         tracks = [(j, *_forecast_track(ob, j, n, dt), fc.probability) for j, fc in enumerate(ob.forecasts)
@@ -533,10 +694,31 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     plain_axes = np.ones((m, 2))
     slot_weight = np.zeros(m)
     keys = []
+    obs_by_id = {ob.obstacle_id: ob for ob in obstacles}
+    centre_xy = slot_xy.copy()
     for j, (_, oid, fidx, xy, head, prob, hl, hw) in enumerate(chosen):
         slot_xy[:, j] = xy
         slot_head[:, j] = head
-        axes[j] = (_SUPER * hl + cl.margin_long_m + cl.headway_s * v0, _SUPER * hw + cl.margin_lat_m)
+        # Headway only on the side that faces the ego: behind a car ahead of the ego (the
+        # ego's own time gap, headway_s x ego speed), in front of a car behind it (half its
+        # time gap, headway_s / 2 x its speed). A keep-out stretched both ways made a car
+        # 25 m ahead in the target lane block every lane change (measured: never complied).
+        ob = obs_by_id[oid]
+        c0, s0_ = math.cos(ob.heading), math.sin(ob.heading)
+        ego_ahead = c0 * (ego.x - ob.x) + s0_ * (ego.y - ob.y) > 0.0
+        # ... and only for a car in the ego's path (beside the ego, or on the reference lane):
+        # a car in the next lane is passed, not followed (a headway on it pushed the ego off
+        # the road while overtaking, measured on merge).
+        lat_ego = abs(-s0_ * (ego.x - ob.x) + c0 * (ego.y - ob.y))
+        _, lat_ref, _ = reference.project(np.array([ob.x, ob.y]))
+        w_ref = float(reference.value_at("width_m", np.array([s0]))[0])
+        in_path = lat_ego < 0.5 * (ob.width + ego.width) + 0.5 or abs(lat_ref) < 0.5 * w_ref + 0.5
+        headway = cl.headway_s if in_path else 0.0
+        ext_back = cl.margin_long_m + (0.0 if ego_ahead else headway * v0)
+        ext_front = cl.margin_long_m + (0.5 * headway * ob.speed if ego_ahead else 0.0)
+        shift = 0.5 * (ext_front - ext_back)
+        centre_xy[:, j] = xy + shift * np.stack([np.cos(head), np.sin(head)], axis=-1)
+        axes[j] = (_SUPER * hl + 0.5 * (ext_front + ext_back), _SUPER * hw + cl.margin_lat_m)
         plain_axes[j] = (_SUPER * hl, _SUPER * hw)
         slot_weight[j] = prob
         keys.append((oid, fidx))
@@ -550,13 +732,14 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     p[sl["v_nominal"]] = v_nom
     p[sl["edge_right"]] = edge_right
     p[sl["edge_left"]] = edge_left
-    p[sl["obs_xy"]] = slot_xy.ravel()
+    p[sl["obs_xy"]] = centre_xy.ravel()  # keep-out centres (headway-shifted); slot_xy: the boxes
     p[sl["obs_heading"]] = slot_head.ravel()
     p[sl["obs_axes"]] = axes.ravel()
     p[sl["slot_weight"]] = slot_weight
     p[sl["weights"]] = nlp.weights
     return ProblemData(x0=x0, u_prev=u_prev, p=p, slot_keys=tuple(keys), slot_axes=plain_axes,
-                       slot_xy=slot_xy, slot_heading=slot_head, notes=tuple(notes))
+                       slot_xy=slot_xy, slot_heading=slot_head, notes=tuple(notes),
+                       lane_width_m=float(reference.value_at("width_m", np.array([s0]))[0]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -665,6 +848,7 @@ class MpcPlanner:
             notes.extend(data.notes)
             w0, y0 = self._warm_start(inp.time_s, data)
             outcome = self._solve(data, w0, y0)
+            outcome = self._escape(data, outcome)
         except Exception as exc:  # numerical trouble in CasADi/OSQP must become a fallback
             data, outcome = None, SolveOutcome(False, None, reason=f"solver exception: {exc!r}")
 
@@ -676,6 +860,31 @@ class MpcPlanner:
                               outcome.violation, None, "; ".join([r for r in (outcome.reason, *notes) if r]), cfg.solver.name)
             return PlanResult(status, traj, stats)
         return self._fallback(inp, data, outcome, notes)
+
+    ESCAPE_SLACK = 0.3  # a plan this deep (normalised) into a keep-out tries the escape guesses
+
+    def _escape(self, data: ProblemData, outcome: SolveOutcome) -> SolveOutcome:
+        """Multi-start for emergencies: when the solve failed, or its plan runs deep into an
+        obstacle's keep-out, solve again from guesses that track the reference shifted one lane
+        width to the left and to the right, and keep the best solved plan (lowest objective).
+
+        Why: a car dead ahead on the ego's line is a saddle of the keep-out (no lateral
+        gradient on its centreline), and braking alone could not avoid it: from the straight
+        guess the SQP converged to braking a little and driving through the car (measured).
+        Deterministic; costs two more solves, only in those frames."""
+        nlp = self.nlp
+        if outcome.ok and float(np.max(outcome.w[nlp.iso: nlp.ise], initial=0.0)) <= self.ESCAPE_SLACK:
+            return outcome
+        best = outcome
+        for off in (-data.lane_width_m, data.lane_width_m):
+            w0 = nlp.project(nlp.tracking_guess(data, off), data)
+            cand = self._solve(data, w0, None)
+            if cand.ok and (not best.ok or cand.objective < best.objective):
+                best = cand
+        if best is not outcome:
+            note = "; ".join(r for r in (best.reason, "escape guess used") if r)
+            best = dataclasses.replace(best, reason=note, solve_time_ms=best.solve_time_ms + outcome.solve_time_ms)
+        return best
 
     def _invalid_reason(self, inp: PlanningInput) -> str | None:
         ego = inp.ego
@@ -723,17 +932,29 @@ class MpcPlanner:
         return self._solve_sqp(data, w0, y0)
 
     def _solve_sqp(self, data: ProblemData, w0: np.ndarray, y0: np.ndarray | None) -> SolveOutcome:
+        """Projected SQP with a merit check. Each iterate is a projected point (inputs clipped,
+        rolled out exactly, slacks minimal: `MpcNlp.project`), so it satisfies dynamics, bounds
+        and the soft constraints, and its objective is an exact merit. A QP step is taken only
+        if the projected point it leads to lowers that objective (else half of it, else the SQP
+        stops). That makes an inexact QP answer usable without trusting it: OSQP's iterate at
+        'solved inaccurate' / 'maximum iterations reached' is a step to test, not a solution
+        (those steps are counted in the reason). Any other status, or a non-finite step, ends
+        the SQP; with no accepted step at all the solve fails (fallback)."""
         nlp, s = self.nlp, self.config.solver
         t0 = time.perf_counter()
         budget_s = s.time_budget_ms * 1e-3
         bounds = nlp.bounds(data)
         lbg, ubg, lbx, ubx = bounds
         w = w0.copy()
+        f_cur = nlp.objective(w, data)
+        _, U = nlp.unpack(w)
+        U = U.copy()
         qp = self._osqp
         Px = nlp.hess_fun(w, data.p)[0].copy()
         y = y0
-        it = 0
-        note = ""
+        accepted, inexact, it = 0, 0, 0
+        stop = ""
+        usable = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE, osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
         for it in range(1, s.sqp_iterations + 1):
             if not nlp.hessian_constant and it > 1:
                 Px = nlp.hess_fun(w, data.p)[0].copy()
@@ -746,30 +967,50 @@ class MpcPlanner:
                 qp.update(q=grad, l=l, u=u, Ax=Ax)
             qp.warm_start(x=np.zeros(nlp.nw), y=y if y is not None else np.zeros(nlp.ng + nlp.nw))
             res = qp.solve(raise_error=False)
-            # OSQP 1.x returns a finite but meaningless x on failure: the status decides.
-            if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-                if it > 1:
-                    # Earlier iterations were solved: keep their iterate (real-time iteration:
-                    # every solved QP step is an improvement), projected and judged below.
-                    note = f"OSQP status '{res.info.status}' at SQP iteration {it}: kept iteration {it - 1}"
-                    it -= 1
-                    break
-                return SolveOutcome(False, None, iterations=it, solve_time_ms=1e3 * (time.perf_counter() - t0),
-                                    reason=f"OSQP status '{res.info.status}' at SQP iteration {it}")
+            status = res.info.status_val
+            # OSQP 1.x returns a finite but meaningless x when infeasible: the status decides.
+            if status not in usable:
+                stop = f"OSQP status '{res.info.status}' at SQP iteration {it}"
+                break
             d = res.x
             if not np.all(np.isfinite(d)):
-                return SolveOutcome(False, None, iterations=it, solve_time_ms=1e3 * (time.perf_counter() - t0),
-                                    reason=f"non-finite QP step at SQP iteration {it}")
-            w = w + d
+                stop = f"non-finite QP step at SQP iteration {it}"
+                break
+            _, U_step = nlp.unpack(w + d)
+            step_ok = False
+            for frac in (1.0, 0.5, 0.25):
+                U_try = U + frac * (U_step - U)
+                w_try = nlp.project(U_try, data)
+                f_try = nlp.objective(w_try, data)
+                if np.isfinite(f_try) and f_try <= f_cur + 1e-9 * max(1.0, abs(f_cur)):
+                    step_ok = True
+                    break
+            if not step_ok:
+                stop = f"no descent at SQP iteration {it}" if status == osqp.SolverStatus.OSQP_SOLVED else \
+                    f"OSQP status '{res.info.status}' at SQP iteration {it}: step rejected (no descent)"
+                break
+            accepted += 1
+            inexact += status != osqp.SolverStatus.OSQP_SOLVED
+            step_max = float(np.max(np.abs(w_try - w)))
+            w, f_cur, U = w_try, f_try, U_try
             y = res.y
-            if float(np.max(np.abs(d))) < s.sqp_tol:
+            if step_max < s.sqp_tol:
                 break
-            if time.perf_counter() - t0 > budget_s:
+            if s.enforce_time_budget and time.perf_counter() - t0 > budget_s:
                 break
-        _, U = nlp.unpack(w)
-        w = nlp.project(U, data)
         elapsed_ms = 1e3 * (time.perf_counter() - t0)
-        return self._judge(w, data, it, elapsed_ms, y, bounds, note)
+        if accepted == 0:
+            if stop.startswith("no descent"):
+                # The QP was solved and no step along it improves the (feasible, projected) warm
+                # start: that point is the SQP's answer, judged like any other.
+                return self._judge(w, data, 0, elapsed_ms, y0, bounds, "no descent from the warm start: kept it")
+            return SolveOutcome(False, None, iterations=it, solve_time_ms=elapsed_ms, reason=stop or "no SQP step accepted")
+        notes = []
+        if inexact:
+            notes.append("inexact QP steps accepted (merit decreased)")
+        if stop and "no descent" not in stop:
+            notes.append(stop.split(" at SQP")[0] + ": SQP stopped early")
+        return self._judge(w, data, accepted, elapsed_ms, y, bounds, "; ".join(notes))
 
     def _solve_ipopt(self, data: ProblemData, w0: np.ndarray) -> SolveOutcome:
         nlp = self.nlp
@@ -796,8 +1037,12 @@ class MpcPlanner:
         if viol > s.max_violation:
             return SolveOutcome(False, w, obj, viol, iterations, elapsed_ms, f"constraint violation {viol:.3g} > {s.max_violation:g}")
         if elapsed_ms > s.time_budget_ms:
-            return SolveOutcome(False, w, obj, viol, iterations, elapsed_ms,
-                                f"over the time budget ({elapsed_ms:.1f} ms > {s.time_budget_ms:g} ms)")
+            if s.enforce_time_budget:
+                return SolveOutcome(False, w, obj, viol, iterations, elapsed_ms,
+                                    f"over the time budget ({elapsed_ms:.1f} ms > {s.time_budget_ms:g} ms)")
+            # Not enforced (the default, so a seeded closed-loop run is reproducible on a loaded
+            # machine): the plan is used and the overrun reported, a fixed string to count.
+            note = "; ".join(r for r in (note, "over the time budget (not enforced)") if r)
         return SolveOutcome(True, w, obj, viol, iterations, elapsed_ms, note, y)
 
     def _trajectory(self, w: np.ndarray) -> Trajectory:

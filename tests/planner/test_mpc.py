@@ -5,7 +5,10 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from types import SimpleNamespace
+
 import numpy as np
+import osqp
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -140,9 +143,18 @@ def test_solver_failure_falls_back_shifted_then_brake():
     planner = MpcPlanner(make_config(time_budget_ms=1e4))
     ok = planner.plan(_inp(t=0.0))
     assert ok.status is PlanStatus.OK
-    # Make every QP fail: OSQP stops after one ADMM iteration ("maximum iterations reached").
-    broken = make_config(osqp_max_iter=1, time_budget_ms=1e4)
+    # Make every QP fail: OSQP reports the QP primal infeasible. (An inexact answer, e.g.
+    # "maximum iterations reached", is a step the SQP tests on its merit, not a failure.)
+    broken = make_config(time_budget_ms=1e4)
     planner_broken = MpcPlanner(broken)
+    real_solve = planner_broken._osqp.solve
+
+    def infeasible(*args, **kwargs):
+        res = real_solve(*args, **kwargs)
+        info = SimpleNamespace(status_val=osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, status="primal infeasible")
+        return SimpleNamespace(x=res.x, y=res.y, info=info)
+
+    planner_broken._osqp.solve = infeasible
     planner_broken.state = planner.state
     ego1 = EgoState(ok.trajectory.x[1], ok.trajectory.y[1], ok.trajectory.heading[1], ok.trajectory.speed[1])
     res = planner_broken.plan(_inp(ego1, t=0.1))
@@ -154,11 +166,19 @@ def test_solver_failure_falls_back_shifted_then_brake():
     _check_safe_trajectory(res.trajectory, broken)
 
 
-def test_time_budget_overrun_falls_back():
-    planner = MpcPlanner(make_config(time_budget_ms=1e-3))
+def test_time_budget_overrun_falls_back_when_enforced():
+    planner = MpcPlanner(make_config(time_budget_ms=1e-3, enforce_time_budget=True))
     res = planner.plan(_inp())
     assert res.status is PlanStatus.FALLBACK_BRAKE
     assert "time budget" in res.stats.reason
+
+
+def test_time_budget_overrun_reported_when_not_enforced():
+    """The default: the plan is used (deterministic closed loop) and the overrun is reported."""
+    planner = MpcPlanner(make_config(time_budget_ms=1e-3))
+    res = planner.plan(_inp())
+    assert res.status is PlanStatus.OK
+    assert "over the time budget (not enforced)" in res.stats.reason
 
 
 # -- SQP vs IPOPT --------------------------------------------------------------------------
