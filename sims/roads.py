@@ -133,14 +133,23 @@ class RoadMap:
                 break
         if target_id is None and route:
             target_id = min(route[0][2], self.group_size(current) - 1)
+        later = self._route_after(b, route)
         if target_id is None or target_id == i:
-            return current, tuple(r for r in route if (r[0], r[1]) != (a, b))
+            return current, later
         step = 1 if target_id > i else -1
         candidate = (a, b, i + step)
         if not self.has_lane(candidate):
             return current, ()
-        later = tuple(r for r in route if (r[0], r[1]) != (a, b))
         return candidate, later
+
+    @staticmethod
+    def _route_after(node: str, route: tuple[LaneIndex, ...]) -> tuple[LaneIndex, ...]:
+        """The part of the route that starts at `node` (the end of the lane the ego is on):
+        never the lanes behind the ego."""
+        for k, lane in enumerate(route):
+            if lane[0] == node:
+                return route[k:]
+        return ()
 
     def sample_path(
         self,
@@ -226,7 +235,7 @@ class RoadMap:
             h = lane.heading_at(min(s_own, lane.length))
             normal = np.array([-np.sin(h), np.cos(h)])  # points to the right (+y for h = 0)
             w_own = lane.width_at(min(s_own, lane.length))
-            lo, hi = -w_own / 2, w_own / 2
+            intervals = []
             for other in lanes:
                 s, r = other.local_coordinates(p)
                 if not (0.0 <= s <= other.length):
@@ -235,8 +244,16 @@ class RoadMap:
                 if abs(r) > 4.5 * w or abs(_wrap(other.heading_at(s) - h)) > 0.5:
                     continue
                 offset = float(np.dot(other.position(s, 0.0) - p, normal))  # + = lies to the right
-                lo = min(lo, offset - w / 2)
-                hi = max(hi, offset + w / 2)
+                intervals.append((offset - w / 2, offset + w / 2))
+            # Drivable only as far as the lanes touch: a parallel lane across grass (the merge
+            # on-ramp) is not reachable road.
+            lo, hi = -w_own / 2, w_own / 2
+            for a_, b_ in sorted(intervals):
+                if b_ > hi and a_ <= hi + 0.5:
+                    hi = b_
+            for a_, b_ in sorted(intervals, key=lambda ab: -ab[1]):
+                if a_ < lo and b_ >= lo - 0.5:
+                    lo = a_
             left[n], right[n] = -lo, hi
         self._edge_cache[index] = (grid, left, right)
         return self._edge_cache[index]
