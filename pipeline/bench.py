@@ -37,7 +37,6 @@ def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, step
 
 
 def run_bench(out: Path, quick: bool = False) -> dict:
-    from pipeline.stacks import STACK_NAMES
 
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"machine": {"platform": platform.platform(), "processor": platform.processor()}, "versions": package_versions()}
@@ -53,7 +52,9 @@ def run_bench(out: Path, quick: bool = False) -> dict:
 
     perc = run_perception_bench(20 if quick else 50)
     result["perception"] = {k: perc[k] for k in ("flow_median_ms", "baseline_median_ms", "ratio") if k in perc} | {k: v for k, v in perc.items() if k.endswith("p95_ms")}
-    best = next(s for s in ("full", "mpc-gt", "idm") if s in STACK_NAMES)
+    from pipeline.evaluate import best_available_stack
+
+    best = best_available_stack()
     result.update(bench_closed_loop(best, steps=40 if quick else 150))
     write_json(out / "bench.json", result)
     (out / "bench.md").write_text(markdown(result))

@@ -87,19 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 DEMO_SCENARIOS = ("highway", "merge", "intersection-left", "exit")
-DEMO_PREFERENCE = ("full", "mpc-gt", "idm")
 
 
 def _demo(args) -> int:
-    from pipeline.evaluate import EvaluateRequest, run_evaluate
+    from pipeline.evaluate import EvaluateRequest, best_available_stack, run_evaluate
     from pipeline.report import markdown_table
-    from pipeline.stacks import STACK_NAMES
 
-    from pipeline.evaluate import load_stack_config
-    from pipeline.stacks import full_stack_available
-
-    available = [s for s in DEMO_PREFERENCE if s in STACK_NAMES and (s != "full" or full_stack_available(load_stack_config(None, ())))]
-    stack = available[0]
+    stack = best_available_stack()
     req = EvaluateRequest(stack=stack, scenarios=DEMO_SCENARIOS, episodes=1, seed=0, out=args.out, workers=2)
     print(f"egoflow demo: stack '{stack}' on {', '.join(DEMO_SCENARIOS)} (1 episode each) -> {args.out}")
     summary = run_evaluate(req, progress=not args.no_progress)

@@ -72,6 +72,20 @@ def _merge(base: dict, top: dict) -> dict:
     return out
 
 
+BEST_FIRST = ("full", "mpc-gt", "idm")
+
+
+def best_available_stack(config: StackConfig | None = None) -> str:
+    """The most complete stack that can run here: `full` needs its perception checkpoint."""
+    from pipeline.stacks import STACK_NAMES, full_stack_available
+
+    config = config or load_stack_config(None, ())
+    for name in BEST_FIRST:
+        if name in STACK_NAMES and (name != "full" or full_stack_available(config)):
+            return name
+    return "idm"
+
+
 def validate(req: EvaluateRequest) -> StackConfig:
     """Every argument checked before anything is written; raises ValueError naming the problem."""
     validate_stack_name(req.stack)
