@@ -34,15 +34,16 @@ class ModelConfig:
     embed_dim: int = 64  # C, shared by FPN levels, flow units and queries
     backbone_channels: tuple[int, ...] = (16, 24, 48, 64, 96)  # stem + 4 stages (strides 4..32)
     num_frames: int = 3  # T frames per clip (current one last)
-    num_queries: int = 40
+    num_queries: int = 49
     num_decoder_layers: int = 2
     num_learned_points: int = 3  # adaptive keypoints per query on top of the 5 fixed ones
     num_heads: int = 4
     motion_modes: int = 6  # K
     motion_steps: int = 30  # 3 s at 0.1 s
     detection_range_m: float = 50.0  # anchors are spread over [-range, range]^2 ... see heads
-    anchor_grid: tuple[int, int] = (10, 4)  # anchors along x (forward) and y (right)
+    anchor_grid: tuple[int, int] = (7, 7)  # anchors along x (forward) and y (right)
     anchor_y_range_m: float = 12.0
+    anchor_speed_mps: float = 20.0  # initial anchor velocity along x (ego frame, absolute) [m/s]
 
     def validate(self) -> None:
         _check(self.image_height % 32 == 0 and self.image_width % 32 == 0, "model.image_height/width",
@@ -65,7 +66,7 @@ class FlowConfig:
     """FlowAD modules (paper 3.1-3.3). Each boolean is one row of the paper's ablation table."""
 
     start_point: bool = True  # partition start from executed poses t-1 -> t (else: front centre)
-    multi_level: bool = True  # flow on every FPN level (else: only the coarsest)
+    multi_level: bool = False  # flow on every FPN level (else: only the coarsest; the default, for latency)
     aggregation: bool = True  # local aggregation over neighbouring units
     size_adjustment: bool = True  # steering-circle dynamic unit sizes
     spatial: bool = True  # spatial flow prediction
@@ -148,6 +149,7 @@ class TrainConfig:
     checkpoint_every: int = 200
     log_every: int = 10
     val_fraction: float = 0.2
+    split_seed: int = 0  # seeds the held-out episode split (fixed across training seeds)
     history_grad: bool = False  # backprop through past frames' backbone (slower)
 
     def validate(self) -> None:
@@ -156,6 +158,7 @@ class TrainConfig:
         _check(self.checkpoint_every >= 1, "train.checkpoint_every", "must be >= 1")
         _check(self.log_every >= 1, "train.log_every", "must be >= 1")
         _check(0.0 <= self.val_fraction < 1.0, "train.val_fraction", "must be in [0, 1)")
+        _check(self.split_seed >= 0, "train.split_seed", "must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -112,7 +112,7 @@ class ClipDataset(Dataset):
     ego_future (S, 3), command () long; plus episode (index) and frame (int).
     """
 
-    def __init__(self, episodes: list[EpisodeInfo], num_frames: int, *, cache_chunks: int = 16) -> None:
+    def __init__(self, episodes: list[EpisodeInfo], num_frames: int, *, cache_chunks: int = 128) -> None:
         if num_frames < 1:
             raise ValueError("num_frames must be >= 1")
         self.episodes = list(episodes)

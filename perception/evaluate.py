@@ -20,7 +20,7 @@ from perception.metrics import FrameDetections, detection_metrics, motion_metric
 from perception.model import FlowADModel, load_checkpoint
 
 
-def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float = 0.05,
+def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float = 0.0,
                         max_frames_per_episode: int | None = None, progress: bool = True) -> list[FrameDetections]:
     """Predictions and ground truth for every frame of the episodes (in order, history cached)."""
     perc = FlowADPerception(model, score_threshold=score_threshold)
@@ -49,15 +49,17 @@ def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float 
 
 
 def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", seed: int = 0,
-             max_range_m: float = 50.0, score_threshold: float = 0.05, max_frames_per_episode: int | None = None,
-             progress: bool = True) -> dict[str, Any]:
+             max_range_m: float = 50.0, score_threshold: float = 0.0, max_frames_per_episode: int | None = None,
+             progress: bool = True, split_seed: int | None = None) -> dict[str, Any]:
     """{"detection": {mAP, NDS, mATE, mASE, mAOE, mAVE, ...}, "motion": {minADE, minFDE, MR, ...}, "eval": {...}}.
 
-    split: "val" (the episodes `train` held out with this seed and the model's val_fraction) or "all".
+    split: "val" (the episodes `train` held out: the model's train.split_seed, unless split_seed is
+    given, and its val_fraction) or "all". seed: torch's seed.
     """
     _, episodes = read_manifest(data_dir)
     if split == "val":
-        _, episodes = split_episodes(episodes, model.config.train.val_fraction, seed)
+        ss = model.config.train.split_seed if split_seed is None else split_seed
+        _, episodes = split_episodes(episodes, model.config.train.val_fraction, ss)
     elif split != "all":
         raise ValueError(f"split must be 'val' or 'all', got {split!r}")
     if not episodes:
@@ -95,8 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--split", default="val", choices=["val", "all"])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
-    res = evaluate_checkpoint(args.checkpoint, args.data, args.out, split=args.split, seed=args.seed)
+    res = evaluate_checkpoint(args.checkpoint, args.data, args.out, split=args.split, seed=args.seed,
+                              threads=args.threads)
     print(json.dumps({"detection": {k: res["detection"][k] for k in ("mAP", "NDS", "mATE", "mAVE")},
                       "motion": res["motion"]}, indent=2))
     return 0

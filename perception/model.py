@@ -11,10 +11,12 @@ all off gives the plain sparse-query baseline that reads raw FPN features.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -88,17 +90,25 @@ class FlowADModel(nn.Module):
         self.query_embed = nn.Parameter(torch.randn(m.num_queries, C) * 0.02)
         self.init_boxes = nn.Parameter(self._initial_boxes())
         self.pos_mlp = nn.Sequential(nn.Linear(10, C), nn.ReLU(), nn.Linear(C, C))
+        # Ego motion (velocity in the current ego frame from the executed poses of the cached
+        # frames, [m/s] / 10) conditions every query: absolute object velocities = ego + relative.
+        self.ego_embed = nn.Linear(2, C)
         self.layers = nn.ModuleList([
             DecoderLayer(dim=C, num_heads=m.num_heads, num_frames=m.num_frames,
                          num_learned_points=m.num_learned_points, enhancement=self.enhancement)
             for _ in range(m.num_decoder_layers)])
         self.motion = MotionHead(dim=C, modes=m.motion_modes, steps=m.motion_steps)
+        self._geom_cache: dict[tuple[int, int, int, int], PartitionGeometry] = {}
 
     def _initial_boxes(self) -> torch.Tensor:
+        """Anchors on a grid: `anchor_grid[0]` rows along x over +-0.9 detection range, and
+        `anchor_grid[1]` columns along y over +-anchor_y_range_m (with the default 7 columns over
+        +-12 m these sit on the lane centres -12, -8, ..., 12 m around the ego); remaining
+        queries random. Velocity starts at `anchor_speed_mps` forward (traffic drives with the ego)."""
         m = self.config.model
         gx, gy = m.anchor_grid
         g = torch.Generator().manual_seed(0)
-        xs = torch.linspace(-0.9, 0.9, gx) * m.detection_range_m
+        xs = torch.linspace(-0.9, 0.9, gx) * m.detection_range_m if gx > 1 else torch.zeros(1)
         ys = torch.linspace(-1, 1, gy) * m.anchor_y_range_m if gy > 1 else torch.zeros(1)
         grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
         extra = m.num_queries - grid.shape[0]
@@ -109,6 +119,7 @@ class FlowADModel(nn.Module):
         boxes[:, 2] = 0.75
         boxes[:, 3:6] = torch.tensor([5.0, 2.0, 1.5]).log()
         boxes[:, 7] = 1.0
+        boxes[:, 8] = m.anchor_speed_mps
         return boxes
 
     # ------------------------------------------------------------------ per-frame encoding
@@ -122,17 +133,38 @@ class FlowADModel(nn.Module):
         feats = tuple(f.reshape(B, N, *f.shape[1:]) for f in feats)
         tokens, units_d, geoms = None, {}, {}
         if self.flow_levels:
-            start_px = partition_start_column(poses, intrinsics, extrinsics, m.image_width, enabled=fl.start_point)
-            sizes = unit_size_scales(poses, ego_width_m=fl.ego_width_m, power=fl.size_power,
-                                     enabled=fl.size_adjustment)
+            # One frame at inference: the same geometry in scalar float32 arithmetic and the
+            # partition memoised by its integer layout (dozens of tiny tensor ops otherwise).
+            fast = B == 1 and not self.training and not torch.is_grad_enabled()
+            if fast:
+                start_f, sizes_f = _geometry_one(poses[0], intrinsics[0], extrinsics[0], m.image_width, fl)
+            else:
+                start_px = partition_start_column(poses, intrinsics, extrinsics, m.image_width,
+                                                  enabled=fl.start_point)
+                sizes = unit_size_scales(poses, ego_width_m=fl.ego_width_m, power=fl.size_power,
+                                         enabled=fl.size_adjustment)
             toks = []
             for lvl in self.flow_levels:
                 P = fl.unit_sizes[lvl]
                 w = feats[lvl].shape[-1]
                 ring = to_ring(feats[lvl])  # (B, C, h, N w)
-                boundary = torch.round(start_px * w / m.image_width).long() % (N * w)
-                p_l, p_r = scaled_unit_sizes(sizes, P, fl.max_size_scale)
-                geom = partition_geometry(boundary, p_l, p_r, ring_width=N * w, units_per_half=self.Kh, base_size=P)
+                if fast:
+                    b_i = int(round(float(start_f * np.float32(w) / np.float32(m.image_width)))) % (N * w)
+                    hi = max(1.0, math.floor(fl.max_size_scale * P))
+                    pl_i, pr_i = (int(min(max(round(float(np.float32(P) * s_)), 1), hi)) for s_ in sizes_f)
+                    key = (lvl, b_i, pl_i, pr_i)
+                    geom = self._geom_cache.get(key)
+                    if geom is None:
+                        if len(self._geom_cache) > 4096:
+                            self._geom_cache.clear()
+                        geom = partition_geometry(torch.tensor([b_i]), torch.tensor([pl_i]), torch.tensor([pr_i]),
+                                                  ring_width=N * w, units_per_half=self.Kh, base_size=P)
+                        self._geom_cache[key] = geom
+                else:
+                    boundary = torch.round(start_px * w / m.image_width).long() % (N * w)
+                    p_l, p_r = scaled_unit_sizes(sizes, P, fl.max_size_scale)
+                    geom = partition_geometry(boundary, p_l, p_r, ring_width=N * w, units_per_half=self.Kh,
+                                              base_size=P)
                 if lvl in self.agg_levels:
                     units = self.aggregation[str(lvl)](extract_units(ring, geom))  # (B, C, h, 2, Kh, P)
                     units_d[lvl] = units
@@ -225,7 +257,7 @@ class FlowADModel(nn.Module):
         if T != m.num_frames:
             raise ValueError(f"decode needs {m.num_frames} frames (model.num_frames), got {T}")
         box = self.init_boxes[None].expand(B, -1, -1)
-        query = self.query_embed[None].expand(B, -1, -1)
+        query = self.query_embed[None] + self.ego_embed(_ego_velocity(poses, ts) / 10.0)[:, None]
         logits, boxes = [], []
         for layer in self.layers:
             pos = self.pos_mlp(self._normalise(box))
@@ -317,6 +349,71 @@ class FlowADModel(nn.Module):
             losses[k] = fl.kl_weight * v
         losses["total"] = sum(losses.values())
         return losses
+
+
+def _geometry_one(poses: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_width: int,
+                  fl: Any) -> tuple[np.float32, tuple[np.float32, np.float32]]:
+    """`partition_start_column` and `unit_size_scales` for one frame in scalar float32 (numpy), the
+    same formulas as the batched tensor versions in perception.geometry (tested equal there).
+    poses (3, 3) (x, y, heading) t-2, t-1, t; intrinsics (N, 3, 3); extrinsics (N, 4, 4).
+    Returns (start ring column [px], (s_left, s_right))."""
+    f32 = np.float32
+    P = poses.detach().numpy().astype(np.float32)
+    K = intrinsics.detach().numpy().astype(np.float32)
+    front = K[0, 0, 2]
+    start = front
+    if fl.start_point:
+        d0, d1 = P[2, 0] - P[1, 0], P[2, 1] - P[1, 1]
+        c, s = np.cos(P[2, 2]), np.sin(P[2, 2])
+        v0, v1 = c * d0 + s * d1, -s * d0 + c * d1
+        n = np.sqrt(v0 * v0 + v1 * v1)
+        if n > f32(1e-6):
+            n = max(n, f32(1e-9))
+            dv = np.array([v0 / n, v1 / n, f32(0.0)], dtype=np.float32)
+            R = extrinsics.detach().numpy().astype(np.float32)[:, :3, :3]
+            d_cam = (R * dv[None, None, :]).sum(-1)  # (N, 3)
+            cam = int(np.argmax(d_cam[:, 2]))
+            dc = d_cam[cam]
+            u = K[cam, 0, 0] * dc[0] / max(dc[2], f32(1e-6)) + K[cam, 0, 2]
+            u = min(max(u, f32(0.0)), f32(image_width - 1e-3))
+            start = f32(cam) * f32(image_width) + u
+    one = f32(1.0)
+    if not fl.size_adjustment:
+        return start, (one, one)
+    (x2, y2), (x1, y1), (x0, y0) = P[0, :2], P[1, :2], P[2, :2]
+    two = f32(2.0)
+    a, b = two * (x0 - x1), two * (y0 - y1)
+    cc = x0**2 + y0**2 - x1**2 - y1**2
+    e, f = two * (x1 - x2), two * (y1 - y2)
+    g = x1**2 + y1**2 - x2**2 - y2**2
+    det = e * b - a * f
+    scale = np.sqrt((a**2 + b**2) * (e**2 + f**2))
+    if abs(det) <= f32(1e-6) * max(scale, f32(1e-12)):
+        return start, (one, one)  # collinear / stationary: r = inf
+    xc = (g * b - cc * f) / det
+    yc = (a * g - cc * e) / (-det)
+    r = np.sqrt((xc - x0) ** 2 + (yc - y0) ** 2)
+    if not np.isfinite(r):
+        return start, (one, one)
+    h = P[2, 2]
+    y_ego = -np.sin(h) * (xc - x0) + np.cos(h) * (yc - y0)
+    half = f32(fl.ego_width_m / 2)
+    outer = ((r + half) / r) ** fl.size_power
+    inner = (max(r - half, f32(0.0)) / r) ** fl.size_power
+    return start, ((outer, inner) if y_ego > 0 else (inner, outer))
+
+
+def _ego_velocity(poses: torch.Tensor, ts: torch.Tensor) -> torch.Tensor:
+    """Ego velocity (B, 2) [m/s] in the current ego frame from the last two cached frames' executed
+    poses (B, T, 3) and timestamps (B, T); zero where they share a timestamp (episode start)."""
+    if poses.shape[1] < 2:
+        return poses.new_zeros(poses.shape[0], 2)
+    d = poses[:, -1, :2] - poses[:, -2, :2]
+    dt = (ts[:, -1] - ts[:, -2]).to(poses.dtype)
+    ok = dt > 1e-6
+    v = torch.where(ok[:, None], d / torch.where(ok, dt, torch.ones_like(dt))[:, None], torch.zeros_like(d))
+    c, s = torch.cos(poses[:, -1, 2]), torch.sin(poses[:, -1, 2])
+    return torch.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], -1)
 
 
 def _pool_rows(ring: torch.Tensor, rows: int) -> torch.Tensor:

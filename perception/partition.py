@@ -175,7 +175,28 @@ class MultiHeadAttention(nn.Module):
         self.out = nn.Linear(dim, dim)
 
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        return self.out(attention(self.q(q), self.k(k), self.v(v), self.heads))
+        if torch.is_grad_enabled() or (q is not k and k is not v):
+            return self.out(attention(self.q(q), self.k(k), self.v(v), self.heads))
+        # Inference with shared inputs: one matrix product for the projections that share an
+        # input (same weights, concatenated once and cached until the parameters change).
+        if q is k:
+            w, b = self._fused("qk", (self.q, self.k))
+            qq, kk = F.linear(q, w, b).chunk(2, dim=-1)
+            vv = self.v(v)
+        else:
+            w, b = self._fused("kv", (self.k, self.v))
+            qq = self.q(q)
+            kk, vv = F.linear(k, w, b).chunk(2, dim=-1)
+        return self.out(attention(qq, kk, vv, self.heads))
+
+    def _fused(self, name: str, layers: tuple[nn.Linear, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        key = tuple((lin.weight._version, lin.bias._version, lin.weight.data_ptr()) for lin in layers)
+        cache = self.__dict__.setdefault("_fused_cache", {})
+        hit = cache.get(name)
+        if hit is None or hit[0] != key:
+            hit = (key, torch.cat([lin.weight for lin in layers]).detach(), torch.cat([lin.bias for lin in layers]).detach())
+            cache[name] = hit
+        return hit[1], hit[2]
 
 
 class LocalAggregation(nn.Module):

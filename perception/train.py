@@ -80,11 +80,13 @@ def train(data_dir: str | Path, config: PerceptionConfig, out_dir: str | Path, e
     random choices; threads: torch CPU threads.
     """
     torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)  # denormal floats late in training slow CPU kernels many-fold
     seed_everything(seed)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tc = config.train
-    train_ds, val_ds, manifest = open_dataset(data_dir, config.model.num_frames, val_fraction=tc.val_fraction, seed=seed)
+    train_ds, val_ds, manifest = open_dataset(data_dir, config.model.num_frames, val_fraction=tc.val_fraction,
+                                               seed=tc.split_seed)
     if len(train_ds) == 0:
         raise ValueError(f"{data_dir}: no training frames after the episode split")
     gen = torch.Generator().manual_seed(seed)
@@ -172,7 +174,7 @@ def train(data_dir: str | Path, config: PerceptionConfig, out_dir: str | Path, e
         "steps": step, "epochs": epochs, "seed": seed, "threads": threads, "wall_s": round(wall, 1),
         "final_losses": last_losses, "train_frames": len(train_ds), "val_frames": len(val_ds),
         "train_episodes": [e.name for e in train_ds.episodes], "val_episodes": [e.name for e in val_ds.episodes],
-        "parameters": count_parameters(model), "data_dir": str(data_dir),
+        "parameters": count_parameters(model), "data_dir": str(data_dir), "split_seed": tc.split_seed,
         "command": command or " ".join(sys.argv),
     }
     save_checkpoint(out / "model.pt", model, extra=summary)

@@ -23,7 +23,9 @@ def _threads():
 def small_config() -> PerceptionConfig:
     """Default modules, fewer queries/layers so the tests stay fast."""
     cfg = PerceptionConfig()
-    model = dataclasses.replace(cfg.model, num_queries=12, anchor_grid=(4, 3), num_decoder_layers=2)
+    model = dataclasses.replace(cfg.model, num_queries=12, anchor_grid=(4, 3), num_decoder_layers=2,
+                                # anchors start at rest so the overfit test has velocity/motion to learn
+                                anchor_speed_mps=0.0)
     train = dataclasses.replace(cfg.train, batch_size=2, val_fraction=0.5, checkpoint_every=2, log_every=1,
                                 warmup_steps=1)
     return cfg.replace(model=model, train=train)

@@ -145,3 +145,50 @@ def test_projection_front_and_right():
     assert valid[0, 1, 2] or valid[0, 2, 2]
     assert valid[0, 3, 3] and float(uv[0, 3, 3, 0]) == pytest.approx(64.0)
     assert np.isfinite(uv.numpy()).all()
+
+
+def test_single_frame_geometry_matches_batched():
+    """The scalar inference path (model._geometry_one) equals the batched tensor geometry."""
+    import math
+
+    import numpy as np
+
+    from perception.config import PerceptionConfig
+    from perception.geometry import make_camera_rig, partition_start_column, scaled_unit_sizes, unit_size_scales
+    from perception.model import _geometry_one
+
+    fl = PerceptionConfig().flow
+    intr, extr = make_camera_rig(6, 64, 128)
+    g = torch.Generator().manual_seed(0)
+    for i in range(300):
+        h0 = float(torch.rand(1, generator=g)) * 6.28 - 3.14
+        step = float(torch.rand(1, generator=g)) * 3
+        dh = (0.0, 0.05, -0.2, 1.0)[i % 4] * float(torch.rand(1, generator=g))
+        hs = [h0, h0 + dh, h0 + 2 * dh]
+        pts = [(0.0, 0.0)]
+        for k in range(2):
+            pts.append((pts[-1][0] + step * math.cos(hs[k + 1]), pts[-1][1] + step * math.sin(hs[k + 1])))
+        poses = torch.tensor([[p[0] - pts[-1][0], p[1] - pts[-1][1], h] for p, h in zip(pts, hs)])[None].float()
+        if i % 25 == 0:
+            poses[:, :, :2] = 0  # standstill
+        st = partition_start_column(poses, intr[None], extr[None], 128, enabled=True)
+        sz = unit_size_scales(poses, ego_width_m=fl.ego_width_m, power=fl.size_power, enabled=True)
+        sf, szf = _geometry_one(poses[0], intr, extr, 128, fl)
+        assert float(sf) == pytest.approx(float(st[0]), abs=1e-3)
+        for P in (8, 1):
+            pl, pr = scaled_unit_sizes(sz, P, fl.max_size_scale)
+            hi = max(1.0, math.floor(fl.max_size_scale * P))
+            fast = [int(min(max(round(float(np.float32(P) * s)), 1), hi)) for s in szf]
+            assert fast == [int(pl), int(pr)]
+
+
+def test_fused_attention_projections_match():
+    from perception.partition import MultiHeadAttention
+
+    torch.manual_seed(0)
+    mha = MultiHeadAttention(16, 4)
+    x, y = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
+    ref_self, ref_cross = mha(x, x, y[:, :5]), mha(x, y, y)
+    with torch.no_grad():
+        assert torch.allclose(mha(x, x, y[:, :5]), ref_self, atol=1e-5)
+        assert torch.allclose(mha(x, y, y), ref_cross, atol=1e-5)

@@ -1,0 +1,242 @@
+"""Ablation table (`egoflow ablation`): train each config per seed for the same number of steps on
+the same data, evaluate on the held-out episodes, benchmark the forward latency, and write
+OUT/ablation.md and OUT/ablation.json with the mean and spread over seeds.
+
+`run_ablation(data_dir, out_dir, configs=("flowad", "baseline"), seeds=(0, 1), steps=N)`.
+
+A config is a name under configs/perception/ ("flowad"), a path to a TOML file, a
+`(name, PerceptionConfig)` pair, or a `"-module"` name that turns one FlowAD module off in the
+default config (see `module_ablation_configs`, one row per module of the paper's table).
+
+Runs live in OUT/runs/<name>_s<seed>/ (losses.csv/png, model.pt, metrics.json). A run whose
+model.pt already holds the same config and step count is reused, not retrained (training is
+deterministic given config, data, seed and steps), so an interrupted ablation resumes.
+Spread: the population standard deviation over seeds (for two seeds, half their difference).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import torch
+
+from perception.config import PerceptionConfig, baseline_config, load_config
+from perception.evaluate import evaluate
+from perception.inference import FlowADPerception
+from perception.model import load_checkpoint
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "perception"
+METRICS = (("detection", "mAP"), ("detection", "NDS"), ("detection", "mATE"), ("detection", "mAVE"),
+           ("motion", "minADE"), ("motion", "minFDE"))
+# The modules of the paper's ablation table, as FlowConfig switches.
+MODULES = ("start_point", "multi_level", "aggregation", "size_adjustment", "spatial", "temporal",
+           "prediction_losses", "object_enhancement")
+
+
+def module_ablation_configs(base: PerceptionConfig | None = None) -> list[tuple[str, PerceptionConfig]]:
+    """One config per FlowAD module: the default with that module switched (off; `multi_level`,
+    off in the default, is switched on)."""
+    base = base or load_config(CONFIG_DIR / "flowad.toml")
+    out = []
+    for mod in MODULES:
+        value = not getattr(base.flow, mod)
+        out.append((f"{'+' if value else '-'}{mod}", base.replace(flow=dataclasses.replace(base.flow, **{mod: value}))))
+    return out
+
+
+def resolve_config(spec: str | Path | tuple[str, PerceptionConfig]) -> tuple[str, PerceptionConfig]:
+    """(row name, config) from a name, a TOML path, a '-module'/'+module' name or a pair."""
+    if isinstance(spec, tuple):
+        return spec[0], spec[1]
+    s = str(spec)
+    if s[:1] in "+-" and s[1:] in MODULES:
+        return _toggle(s)
+    path = Path(s)
+    if path.suffix != ".toml":
+        path = CONFIG_DIR / f"{s}.toml"
+    if not path.is_file():
+        raise FileNotFoundError(f"ablation config not found: {spec} (looked for {path})")
+    return path.stem, load_config(path)
+
+
+def _toggle(spec: str) -> tuple[str, PerceptionConfig]:
+    base = load_config(CONFIG_DIR / "flowad.toml")
+    return spec, base.replace(flow=dataclasses.replace(base.flow, **{spec[1:]: spec[0] == "+"}))
+
+
+def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: int, steps: int, threads: int,
+                    progress: bool) -> dict[str, Any]:
+    from perception.train import train
+
+    summary_path = run_dir / "train_summary.json"
+    model_path = run_dir / "model.pt"
+    if summary_path.is_file() and model_path.is_file():
+        summary = json.loads(summary_path.read_text())
+        blob = torch.load(model_path, map_location="cpu", weights_only=False)
+        if summary.get("steps") == steps and summary.get("seed") == seed and blob.get("config") == cfg.to_dict():
+            summary["reused"] = True
+            return summary
+    cmd = (f"python -m perception.train --data {data_dir} --config <ablation:{run_dir.name}> --out {run_dir} "
+           f"--epochs 1000 --max-steps {steps} --seed {seed} --threads {threads}")
+    return train(data_dir, cfg, run_dir, epochs=1000, seed=seed, threads=threads, max_steps=steps, resume=True,
+                 progress=progress, command=cmd)
+
+
+def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0) -> dict[str, float]:
+    """Median per-frame latency [ms] of each model's FlowADPerception.step (six cameras, history
+    cached), interleaved in rounds on one run so machine-load drift hits every row alike."""
+    from benchmarks.perception_bench import _time_steps
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        times: dict[str, list[float]] = {k: [] for k in models}
+        rounds = 5
+        per = max(1, math.ceil(frames / rounds))
+        percs = {k: FlowADPerception(m, score_threshold=0.0) for k, m in models.items()}
+        for r in range(rounds):
+            for k, p in percs.items():
+                times[k] += _time_steps(p, per, 8 if r == 0 else 3, seed)
+        return {k: statistics.median(v) for k, v in times.items()}
+    finally:
+        torch.set_num_threads(prev)
+
+
+def _mean_spread(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    if not len(arr):
+        return float("nan"), float("nan")
+    return float(arr.mean()), float(arr.std())
+
+
+def run_ablation(data_dir: str | Path, out_dir: str | Path,
+                 configs: Iterable[str | Path | tuple[str, PerceptionConfig]] = ("flowad", "baseline"),
+                 seeds: Iterable[int] = (0, 1), steps: int = 1000, *, threads: int = 2, bench_frames: int = 40,
+                 bench_threads: int = 1, max_range_m: float = 50.0, max_eval_frames_per_episode: int | None = None,
+                 progress: bool = True, command: str | None = None) -> dict[str, Any]:
+    """Train every config for every seed (same data, same steps), evaluate on the held-out episodes
+    (objects within max_range_m), time the forward pass on `bench_threads` threads, and write
+    OUT/ablation.json and OUT/ablation.md. Returns the JSON object.
+    """
+    data_dir, out = Path(data_dir), Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = tuple(int(s) for s in seeds)
+    rows = [resolve_config(c) for c in configs]
+    names = [n for n, _ in rows]
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate ablation rows: {names}")
+    t0 = time.perf_counter()
+    runs: dict[str, dict[int, dict[str, Any]]] = {}
+    for name, cfg in rows:
+        for seed in seeds:
+            run_dir = out / "runs" / f"{name}_s{seed}"
+            summary = _train_or_reuse(data_dir, cfg, run_dir, seed, steps, threads, progress)
+            metrics_path = run_dir / "metrics.json"
+            model, _ = load_checkpoint(run_dir / "model.pt")
+            cached = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
+            if cached and cached.get("steps") == steps and cached.get("eval", {}).get("max_range_m") == max_range_m \
+                    and cached.get("eval", {}).get("max_frames_per_episode") == max_eval_frames_per_episode:
+                res = cached
+            else:
+                torch.set_num_threads(threads)
+                res = evaluate(model, data_dir, split="val", seed=seed, max_range_m=max_range_m,
+                               max_frames_per_episode=max_eval_frames_per_episode, progress=progress)
+                res["eval"]["max_frames_per_episode"] = max_eval_frames_per_episode
+                res["steps"] = steps
+                metrics_path.write_text(json.dumps(res, indent=2))
+            runs.setdefault(name, {})[seed] = {"metrics": res, "train_wall_s": summary.get("wall_s"),
+                                               "reused": bool(summary.get("reused"))}
+    # Latency of every row (seed-0 weights; latency does not depend on the weights).
+    models = {name: load_checkpoint(out / "runs" / f"{name}_s{seeds[0]}" / "model.pt")[0] for name in names}
+    lat = _latencies(models, bench_frames, bench_threads)
+    base_name = next((n for n, c in rows if c.flow == baseline_config(c).flow), None)
+
+    table: dict[str, Any] = {}
+    for name, cfg in rows:
+        entry: dict[str, Any] = {"flow": dataclasses.asdict(cfg.flow), "per_seed": {}}
+        for sec, key in METRICS:
+            vals = [runs[name][s]["metrics"][sec][key] for s in seeds]
+            mean, spread = _mean_spread(vals)
+            entry[key] = {"mean": mean, "spread": spread, "values": vals}
+        entry["latency_ms"] = lat[name]
+        entry["latency_ratio"] = lat[name] / lat[base_name] if base_name else None
+        entry["train_wall_s"] = [runs[name][s]["train_wall_s"] for s in seeds]
+        entry["per_seed"] = {str(s): {key: runs[name][s]["metrics"][sec][key] for sec, key in METRICS} for s in seeds}
+        table[name] = entry
+    result = {
+        "data_dir": str(data_dir), "steps": steps, "seeds": list(seeds), "threads": threads,
+        "bench_threads": bench_threads, "bench_frames": bench_frames, "max_range_m": max_range_m,
+        "held_out_episodes": runs[names[0]][seeds[0]]["metrics"]["eval"]["episodes"],
+        "baseline_row": base_name, "rows": table, "wall_s": round(time.perf_counter() - t0, 1),
+        "command": command or " ".join(sys.argv),
+        "spread": "population standard deviation over seeds (two seeds: half their difference)",
+    }
+    (out / "ablation.json").write_text(json.dumps(_finite(result), indent=2))
+    (out / "ablation.md").write_text(format_markdown(result))
+    return result
+
+
+def _finite(obj: Any) -> Any:
+    """NaN/inf -> None so ablation.json is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def format_markdown(result: dict[str, Any]) -> str:
+    """The ablation table as Markdown: mean ± spread over seeds per metric, latency and ratio."""
+    seeds = result["seeds"]
+    lines = [f"# FlowAD ablation: {result['steps']} training steps, seeds {', '.join(map(str, seeds))}", "",
+             f"Data `{result['data_dir']}`; held-out episodes {', '.join(result['held_out_episodes'])}; objects "
+             f"within {result['max_range_m']:g} m. Values: mean ± {result['spread']}. Latency: median per-frame "
+             f"forward (six cameras, T-frame history cached) on {result['bench_threads']} thread(s), all rows "
+             f"interleaved in one run; ratio against `{result['baseline_row']}`.", "",
+             "| config | mAP ↑ | NDS ↑ | mATE [m] ↓ | mAVE [m/s] ↓ | minADE [m] ↓ | minFDE [m] ↓ | latency [ms] | ratio |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, e in result["rows"].items():
+        cells = [f"{e[k]['mean']:.3f} ± {e[k]['spread']:.3f}" for _, k in METRICS]
+        ratio = f"{e['latency_ratio']:.2f}" if e["latency_ratio"] is not None else "-"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['latency_ms']:.1f} | {ratio} |")
+    lines += ["", "Per seed:", "", "| config | seed | " + " | ".join(k for _, k in METRICS) + " |",
+              "|---|---|" + "---|" * len(METRICS)]
+    for name, e in result["rows"].items():
+        for s, vals in e["per_seed"].items():
+            lines.append(f"| {name} | {s} | " + " | ".join(f"{vals[k]:.3f}" for _, k in METRICS) + " |")
+    lines += ["", f"Command: `{result['command']}`", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="FlowAD ablation table (train, evaluate, benchmark)")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--configs", default="flowad,baseline",
+                    help="comma-separated names/paths; 'modules' adds one row per FlowAD module")
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    specs: list[Any] = []
+    for c in args.configs.split(","):
+        specs += module_ablation_configs() if c == "modules" else [c]
+    res = run_ablation(args.data, args.out, specs, [int(s) for s in args.seeds.split(",")], args.steps,
+                       threads=args.threads, command="python -m perception.ablation " + " ".join(argv or sys.argv[1:]))
+    print((Path(args.out) / "ablation.md").read_text())
+    return 0 if res["rows"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

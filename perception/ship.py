@@ -1,0 +1,98 @@
+"""Shipping a trained checkpoint into checkpoints/<name>/: model.pt (weights + embedded config,
+no optimiser state) and manifest.json (the exact commands and seeds that produced it, its config,
+its metrics on the held-out episodes and on a small regenerable held-out set).
+
+The small set exists because data/ is not committed: `make_small_heldout(dir)` records it again
+(`SMALL_SET`: the first 40 steps of the held-out highway episode, seed 2, which the training split
+never sees), and tests/perception/test_shipped_checkpoints.py compares a checkpoint's metrics on
+it with `manifest["metrics"]["small_set"]`.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from perception.evaluate import evaluate
+from perception.model import FlowADModel, count_parameters, load_checkpoint, save_checkpoint
+
+DATA_COMMAND = "egoflow collect --scenario highway,merge --episodes 4 --seed 0 --out data/collect"
+# highway_seed00002 is a held-out episode of data/collect under train.split_seed = 0.
+SMALL_SET = {"scenarios": ["highway"], "episodes": 1, "seed": 2, "max_steps": 40, "expert": "idm"}
+SMALL_SET_CODE = ('perception.ship.make_small_heldout(OUT)  # = run_collect(CollectRequest(("highway",), 1, 2, OUT, '
+                  'max_steps=40)) with the idm expert; perception.ship.small_set_metrics(model, OUT)')
+KEYS = {"detection": ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE"), "motion": ("minADE", "minFDE", "MR")}
+
+
+def make_small_heldout(out_dir: str | Path, expert: str = "idm") -> Path:
+    """Record the small held-out set (`SMALL_SET`) into out_dir with `expert` driving (idm, the
+    expert that recorded data/collect, so the set does not change when the MPC is tuned); this is
+    `pipeline.collect.run_collect(CollectRequest(("highway",), 1, 2, OUT, max_steps=40))` with the
+    expert pinned. Returns out_dir."""
+    from pipeline import collect as pc
+
+    out = Path(out_dir)
+    config = pc.load_stack_config(None, ())
+    writer = pc.DatasetWriter(out, config.camera, {"seed": SMALL_SET["seed"], "scenarios": SMALL_SET["scenarios"],
+                                                   "expert": expert, "config": pc.to_dict(config)})
+    for scenario in SMALL_SET["scenarios"]:
+        for e in range(SMALL_SET["episodes"]):
+            seed = SMALL_SET["seed"] + e
+            buffer = pc.EpisodeBuffer()
+            record = pc.run_episode(pc.get_scenario(scenario), pc.build_stack(expert, config), seed,
+                                    sensor_fn=pc.camera_sensor_fn(pc.CameraRig(config.camera)), hooks=(buffer,),
+                                    max_steps=SMALL_SET["max_steps"])
+            writer.write(scenario, seed, pc.episode_arrays(buffer),
+                         {"expert": expert, "end_reason": record.end_reason, "crashed": record.crashed})
+    return out
+
+
+def summarise(result: dict[str, Any]) -> dict[str, Any]:
+    """The metrics a manifest keeps from an `evaluate` result."""
+    out = {sec: {k: result[sec][k] for k in keys if k in result[sec]} for sec, keys in KEYS.items()}
+    out["frames"] = result["eval"]["frames"]
+    out["episodes"] = result["eval"]["episodes"]
+    return out
+
+
+def small_set_metrics(model: FlowADModel, small_dir: str | Path) -> dict[str, Any]:
+    torch.manual_seed(0)
+    return summarise(evaluate(model, small_dir, split="all", progress=False))
+
+
+def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_command: str, eval_command: str,
+         held_out: dict[str, Any], small_dir: str | Path, latency: dict[str, Any] | None = None,
+         notes: str = "") -> dict[str, Any]:
+    """Copy run_dir/model.pt (weights only) to dest/model.pt and write dest/manifest.json."""
+    run_dir, dest = Path(run_dir), Path(dest)
+    model, extra = load_checkpoint(run_dir / "model.pt")
+    dest.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(dest / "model.pt", model, extra={k: extra[k] for k in ("steps", "seed", "wall_s", "command")
+                                                     if k in extra})
+    small = small_set_metrics(model, small_dir)
+    cfg = model.config
+    manifest = {
+        "name": dest.name,
+        "model_file": "model.pt",
+        "size_bytes": (dest / "model.pt").stat().st_size,
+        "parameters": count_parameters(model),
+        "commands": {"dataset": DATA_COMMAND, "train": train_command, "evaluate": eval_command,
+                     "small_set": SMALL_SET_CODE},
+        "seeds": {"train": extra.get("seed"), "split": cfg.train.split_seed, "dataset": 0,
+                  "small_set": SMALL_SET["seed"]},
+        "training": {k: extra.get(k) for k in ("steps", "wall_s", "threads", "train_frames", "val_frames",
+                                               "train_episodes", "val_episodes")},
+        "config_file": config_file,
+        "config": cfg.to_dict(),
+        "metrics": {"held_out": held_out, "small_set": small, "latency": latency or {}},
+        "small_set": SMALL_SET,
+        "tolerance": {"mAP": 0.02, "NDS": 0.02, "mATE": 0.05, "mAVE": 0.1, "minADE": 0.1, "minFDE": 0.15},
+        "environment": {"torch": torch.__version__, "python": platform.python_version()},
+        "notes": notes,
+    }
+    (dest / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return manifest

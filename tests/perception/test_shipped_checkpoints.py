@@ -1,0 +1,60 @@
+"""The shipped checkpoints (checkpoints/flowad, checkpoints/baseline) load, match their manifests,
+and reproduce their manifest metrics on the small held-out set, which this test records again
+itself (data/ is not committed): the first 40 steps of the held-out highway episode (seed 2)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from perception.config import load_config
+from perception.model import load_checkpoint
+from perception.ship import SMALL_SET, make_small_heldout, small_set_metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+SHIPPED = ("flowad", "baseline")
+
+
+def _manifest(name: str) -> dict:
+    path = ROOT / "checkpoints" / name / "manifest.json"
+    assert path.is_file(), f"missing {path}"
+    return json.loads(path.read_text())
+
+
+@pytest.fixture(scope="module")
+def small_set(tmp_path_factory) -> Path:
+    return make_small_heldout(tmp_path_factory.mktemp("small_heldout"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_manifest_and_checkpoint_load(name):
+    man = _manifest(name)
+    path = ROOT / "checkpoints" / name / man["model_file"]
+    assert path.stat().st_size <= 20 * 1024 * 1024
+    for key in ("dataset", "train", "evaluate"):
+        assert man["commands"][key]
+    assert man["seeds"]["train"] is not None
+    cfg = load_config(ROOT / man["config_file"])
+    model, _ = load_checkpoint(path, cfg)  # raises if the embedded config differs from the TOML
+    assert json.loads(json.dumps(model.config.to_dict())) == man["config"]
+    assert man["small_set"] == SMALL_SET
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_reproduces_small_set_metrics(name, small_set):
+    man = _manifest(name)
+    model, _ = load_checkpoint(ROOT / "checkpoints" / name / man["model_file"])
+    got = small_set_metrics(model, small_set)
+    want = man["metrics"]["small_set"]
+    assert got["frames"] == want["frames"]
+    tol = man["tolerance"]
+    for sec, key in (("detection", "mAP"), ("detection", "NDS"), ("detection", "mATE"), ("detection", "mAVE"),
+                     ("motion", "minADE"), ("motion", "minFDE")):
+        assert got[sec][key] == pytest.approx(want[sec][key], abs=tol[key]), f"{name} {key}"
+
+
+def test_default_beats_nothing():
+    """The shipped default detects something on the held-out episodes (guards an untrained ship)."""
+    assert _manifest("flowad")["metrics"]["held_out"]["detection"]["mAP"] > 0.05
