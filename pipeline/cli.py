@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=int, default=None)
     tr.add_argument("--max-steps", type=int, default=None)
     tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--threads", type=int, default=2)
+    tr.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a shared 2-core machine)")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     tr.add_argument("--no-progress", action="store_true")
 
@@ -73,6 +73,14 @@ def build_parser() -> argparse.ArgumentParser:
     ol.add_argument("--split", choices=("val", "all"), default="val")
     ol.add_argument("--seed", type=int, default=0, help="the training seed (selects its held-out episodes)")
     ol.add_argument("--threads", type=int, default=2)
+
+    ab = sub.add_parser("ablation", help="train + evaluate perception configs over seeds: ablation.md/json")
+    ab.add_argument("--data", required=True, type=Path)
+    ab.add_argument("--out", required=True, type=Path)
+    ab.add_argument("--configs", default="flowad,baseline", help="names in configs/perception, TOML paths, or 'modules' for one row per module")
+    ab.add_argument("--seeds", default="0,1")
+    ab.add_argument("--steps", type=int, default=1200)
+    ab.add_argument("--threads", type=int, default=1)
 
     cmp_ = sub.add_parser("compare", help="side-by-side tables and plots of evaluate folders")
     cmp_.add_argument("folders", nargs="+", type=Path)
@@ -165,6 +173,27 @@ def _open_loop(args) -> int:
     return 0
 
 
+def _ablation(args) -> int:
+    from perception.ablation import MODULES, run_ablation
+
+    if not (args.data / "manifest.json").is_file():
+        raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
+    try:
+        seeds = tuple(int(x) for x in args.seeds.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"--seeds: expected comma-separated integers, got '{args.seeds}'") from None
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1; got {args.steps}")
+    configs: list = []
+    for c in (c.strip() for c in args.configs.split(",") if c.strip()):
+        # 'modules' expands to one row per module, each switched off in the default model.
+        configs.extend(f"-{m}" for m in MODULES) if c == "modules" else configs.append(c)
+    run_ablation(args.data, args.out, configs=configs, seeds=seeds, steps=args.steps, threads=args.threads,
+                 command="egoflow " + " ".join(sys.argv[1:]))
+    print((args.out / "ablation.md").read_text())
+    return 0
+
+
 def _compare(args) -> int:
     from pipeline.compare import markdown, run_compare
 
@@ -194,7 +223,7 @@ def _scenarios(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "train": _train, "open-loop": _open_loop, "scenarios": _scenarios}
+    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "ablation": _ablation, "train": _train, "open-loop": _open_loop, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)
     except (ValueError, FileNotFoundError, KeyError) as exc:
