@@ -174,7 +174,7 @@ def _open_loop(args) -> int:
 
 
 def _ablation(args) -> int:
-    from perception.ablation import MODULES, run_ablation
+    from perception.ablation import module_ablation_configs, run_ablation
 
     if not (args.data / "manifest.json").is_file():
         raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
@@ -186,8 +186,8 @@ def _ablation(args) -> int:
         raise ValueError(f"--steps must be >= 1; got {args.steps}")
     configs: list = []
     for c in (c.strip() for c in args.configs.split(",") if c.strip()):
-        # 'modules' expands to one row per module, each switched off in the default model.
-        configs.extend(f"-{m}" for m in MODULES) if c == "modules" else configs.append(c)
+        # 'modules' expands to one row per module, each switched in the default model.
+        configs.extend(module_ablation_configs()) if c == "modules" else configs.append(c)
     run_ablation(args.data, args.out, configs=configs, seeds=seeds, steps=args.steps, threads=args.threads,
                  command="egoflow " + " ".join(sys.argv[1:]))
     print((args.out / "ablation.md").read_text())
