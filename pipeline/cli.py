@@ -167,8 +167,16 @@ def _open_loop(args) -> int:
 
     if not args.checkpoint.is_file():
         raise ValueError(f"--checkpoint {args.checkpoint}: no such file")
+    from pipeline.open_loop import tracking_metrics
+    from pipeline.results import write_json
+
     result = evaluate_checkpoint(args.checkpoint, args.data, args.out, threads=args.threads, split=args.split, seed=args.seed)
-    print(json.dumps({k: result[k] for k in ("detection", "motion") if k in result}, indent=2))
+    result["tracking"] = tracking_metrics(args.checkpoint, args.data, split=args.split, threads=args.threads)
+    path = args.out / "metrics.json"
+    merged = json.loads(path.read_text()) if path.is_file() else {}
+    merged["tracking"] = result["tracking"]
+    write_json(path, merged)
+    print(json.dumps({k: result[k] for k in ("detection", "motion", "tracking") if k in result}, indent=2))
     print(f"metrics: {args.out / 'metrics.json'}")
     return 0
 
