@@ -100,14 +100,18 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None) -> dict:
+def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None, shared_warm_start: bool = True) -> dict:
     """Solves every problem with SQP+OSQP and with IPOPT. Returns (times in ms, solver part of
     `plan`, i.e. without building the parameters, which both share):
 
     sqp_osqp_median_ms, sqp_osqp_p95_ms, ipopt_median_ms, ipopt_p95_ms;
     speedup_median = ipopt_median / sqp_median, speedup_p95 = ipopt_p95 / sqp_p95;
-    objective_gap_rel: median over problems both solved of |J_sqp - J_ipopt| / |J_ipopt|
-    (objective_gap_rel_p95 and _max beside it); max_violation: the largest constraint
+    objective_gap_rel: median over problems both solved of |J_sqp - J_ipopt| / |J_ipopt|, per
+    problem (objective_gap_rel_p95 and _max beside it; objective_gap_signed_p95 of
+    (J_sqp - J_ipopt) / |J_ipopt|, < 0 where SQP found the lower objective;
+    objective_within_1pct: share of problems with J_sqp <= 1.01 J_ipopt... in |J_ipopt| terms);
+    shared_warm_start (default): IPOPT is warm-started from SQP's own starting point each
+    problem (else each solver from its own previous solution); max_violation: the largest constraint
     violation of an accepted SQP solution; problems: how many; plus sqp_osqp_plan_median_ms
     (the whole plan() call), fallback counts per solver, and the problems compared.
     The time budget is lifted for both (a benchmark measures, it does not fall back)."""
@@ -120,7 +124,14 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
     t_sqp, t_ipo, t_plan, gaps, viol = [], [], [], [], []
     fallbacks = {"sqp_osqp": 0, "ipopt": 0}
     iters = {"sqp_osqp": [], "ipopt": []}
+    signed = []
     for inp in problems:
+        if shared_warm_start:
+            # IPOPT starts from exactly the point SQP starts from (SQP's previous solution,
+            # shifted): the NLP is non-convex (pass left / right / brake), so from their own
+            # warm starts the two drift into different local optima for whole stretches and
+            # the gap would measure that drift, not the solver.
+            ipo.state = None if sqp.state is None else dataclasses.replace(sqp.state, y=None)
         t0 = time.perf_counter()
         r_s = sqp.plan(inp)
         t_plan.append(1e3 * (time.perf_counter() - t0))
@@ -140,7 +151,8 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
         if ok_s and ok_i:
             j_s = sum(r_s.stats.cost_terms.values())
             j_i = sum(r_i.stats.cost_terms.values())
-            gaps.append(abs(j_s - j_i) / max(abs(j_i), 1e-9))
+            signed.append((j_s - j_i) / max(abs(j_i), 1e-9))
+            gaps.append(abs(signed[-1]))
     sm, s95, im, i95 = _pct(t_sqp, 50), _pct(t_sqp, 95), _pct(t_ipo, 50), _pct(t_ipo, 95)
     return {
         "sqp_osqp_median_ms": sm,
@@ -152,6 +164,8 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
         "objective_gap_rel": _pct(gaps, 50),
         "objective_gap_rel_p95": _pct(gaps, 95),
         "objective_gap_rel_max": float(max(gaps)) if gaps else float("nan"),
+        "objective_gap_signed_p95": _pct(signed, 95),
+        "objective_within_1pct": float(np.mean(np.asarray(signed) <= 0.01)) if signed else float("nan"),
         "max_violation": float(max(viol)) if viol else float("nan"),
         "problems": len(problems),
         "problems_compared": len(gaps),
@@ -161,6 +175,7 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
         "fallbacks": fallbacks,
         "horizon_steps": cfg.n_steps,
         "obstacle_slots": cfg.clearance.max_slots,
+        "warm_start": "shared (IPOPT from SQP's starting point)" if shared_warm_start else "own",
     }
 
 
@@ -174,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0", help="comma-separated seeds for --record")
     ap.add_argument("--save-problems", default=None, help="pickle the problems here")
     ap.add_argument("--problems", default=None, help="replay problems pickled by --save-problems")
+    ap.add_argument("--own-warm-start", action="store_true", help="IPOPT warm-starts from its own previous solution (default: from SQP's starting point)")
     args = ap.parse_args(argv)
     if args.record or args.problems:
         from pipeline.evaluate import load_stack_config
@@ -192,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         source = f"synthetic: {args.steps} steps, seed {args.seed}"
     if args.save_problems:
         save_problems(args.save_problems, problems)
-    result = run_mpc_bench(problems, cfg)
+    result = run_mpc_bench(problems, cfg, shared_warm_start=not args.own_warm_start)
     result["source"] = source
     text = json.dumps(result, indent=2)
     if args.out:

@@ -36,6 +36,41 @@ def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, step
     }
 
 
+MPC_PROBLEMS = Path(__file__).resolve().parent.parent / "results" / "mpc_bench" / "problems.pkl"
+MPC_RECORD_SCENARIOS = ("highway-dense", "merge", "roundabout", "intersection-left")
+MPC_KEYS = ("sqp_osqp_median_ms", "sqp_osqp_p95_ms", "ipopt_median_ms", "ipopt_p95_ms", "speedup_median", "speedup_p95",
+            "objective_gap_rel", "max_violation", "problems")
+
+
+def bench_mpc(quick: bool = False, problems_path: Path | None = None) -> dict:
+    """SQP+OSQP against IPOPT on the same NLPs, replayed from closed-loop `mpc-gt` runs
+    (benchmarks.mpc_bench.run_mpc_bench). Problems: `problems_path` (default
+    results/mpc_bench/problems.pkl) when it exists, else recorded fresh (seed 0, 40 frames of
+    each of MPC_RECORD_SCENARIOS; 20 in quick mode) and saved there for the next run. quick
+    replays only the first 2 s of each recorded episode (order kept, so warm starts are as in
+    closed loop). Returns the DESIGN keys first, then the bench's other fields."""
+    from benchmarks.mpc_bench import load_problems, record_closed_loop_problems, run_mpc_bench, save_problems
+    from pipeline.evaluate import load_stack_config
+
+    stack_cfg = load_stack_config(None, ())
+    path = Path(problems_path) if problems_path is not None else MPC_PROBLEMS
+    if path.is_file():
+        problems, source = load_problems(path), str(path)
+    else:
+        steps = 20 if quick else 40
+        problems = record_closed_loop_problems(MPC_RECORD_SCENARIOS, [0], steps, stack_cfg)
+        source = f"recorded now: {','.join(MPC_RECORD_SCENARIOS)} seed 0, {steps} frames each"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_problems(path, problems)
+        except OSError:
+            pass
+    if quick:
+        problems = [p for p in problems if p.time_s < 2.0 - 1e-9]
+    res = run_mpc_bench(problems, stack_cfg.mpc)
+    return {k: res[k] for k in MPC_KEYS} | {k: v for k, v in res.items() if k not in MPC_KEYS} | {"source": source}
+
+
 def run_bench(out: Path, quick: bool = False) -> dict:
 
     out.mkdir(parents=True, exist_ok=True)
@@ -52,6 +87,7 @@ def run_bench(out: Path, quick: bool = False) -> dict:
 
     perc = run_perception_bench(20 if quick else 50)
     result["perception"] = {k: perc[k] for k in ("flow_median_ms", "baseline_median_ms", "ratio") if k in perc} | {k: v for k, v in perc.items() if k.endswith("p95_ms")}
+    result["mpc"] = bench_mpc(quick=quick)
     from pipeline.evaluate import best_available_stack
 
     best = best_available_stack()

@@ -106,7 +106,9 @@ class SolverConfig:
     """Which solver and how hard it tries.
 
     name: "sqp_osqp" (default) or "ipopt" (the reference). sqp_iterations: most SQP
-    iterations per plan; sqp_tol: stop when the step's largest entry is below this.
+    iterations per plan; sqp_tol: stop when the step's largest entry is below this;
+    sqp_ftol: ... or when an accepted step lowers the objective by less than this fraction of
+    |objective| (1e-3 stopped too early: 2x more recorded problems >1% above IPOPT, measured).
     time_budget_ms [ms]: with enforce_time_budget, a solve that takes longer is discarded
     (fallback) and the SQP stops iterating once over it; without (the default), the work per
     plan is bounded deterministically by sqp_iterations x osqp_max_iter, an overrun is reported
@@ -121,14 +123,19 @@ class SolverConfig:
     name: str = "sqp_osqp"
     sqp_iterations: int = 4
     sqp_tol: float = 1e-3
+    sqp_ftol: float = 1e-6
     time_budget_ms: float = 100.0
     enforce_time_budget: bool = False
-    osqp_eps_abs: float = 1e-4
-    osqp_eps_rel: float = 1e-4
-    osqp_max_iter: int = 300
+    # OSQP's default 1e-3: every QP answer is only a step the merit check tests, so a tighter
+    # QP buys nothing (measured on 320 recorded problems: 2.4x fewer ADMM iterations than 1e-4,
+    # same objectives); the cap bounds a frame's work (an unfinished QP step is still tested): 100 vs
+    # 300 measured 3.8x vs 2.8x p95 speedup over IPOPT with a lower objective gap (p95 0.65%).
+    osqp_eps_abs: float = 1e-3
+    osqp_eps_rel: float = 1e-3
+    osqp_max_iter: int = 100
     ipopt_tol: float = 1e-7
     ipopt_max_iter: int = 200
-    max_violation: float = 1e-2
+    max_violation: float = 1e-3  # 1e-2 let a 5e-3 rate-limit violation (braking near standstill) through (bench, measured)
     compile_functions: bool = True
 
     def __post_init__(self) -> None:
@@ -140,7 +147,7 @@ class SolverConfig:
         _check(isinstance(self.enforce_time_budget, bool), p + "enforce_time_budget",
                f"must be true or false; got {self.enforce_time_budget!r}")
         _check(isinstance(self.compile_functions, bool), p + "compile_functions", f"must be true or false; got {self.compile_functions!r}")
-        _positive(self, "sqp_tol", "time_budget_ms", "osqp_eps_abs", "osqp_eps_rel", "ipopt_tol", "max_violation", prefix=p)
+        _positive(self, "sqp_tol", "sqp_ftol", "time_budget_ms", "osqp_eps_abs", "osqp_eps_rel", "ipopt_tol", "max_violation", prefix=p)
 
 
 DEFAULT_WEIGHTS: dict[str, float] = {

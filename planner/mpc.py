@@ -861,7 +861,11 @@ class MpcPlanner:
             return PlanResult(status, traj, stats)
         return self._fallback(inp, data, outcome, notes)
 
-    ESCAPE_SLACK = 0.3  # a plan this deep (normalised) into a keep-out tries the escape guesses
+    # A plan this deep (normalised) into a keep-out tries the escape guesses. 0.3 left the SQP
+    # stuck braking behind a car on its own line (a saddle: no lateral gradient) with a
+    # shallower intrusion, at 2-9x IPOPT's objective from the same warm start (measured on
+    # recorded merge / highway-dense frames); 0.1 finds IPOPT's swerve.
+    ESCAPE_SLACK = 0.1
 
     def _escape(self, data: ProblemData, outcome: SolveOutcome) -> SolveOutcome:
         """Multi-start for emergencies: when the solve failed, or its plan runs deep into an
@@ -992,9 +996,10 @@ class MpcPlanner:
             accepted += 1
             inexact += status != osqp.SolverStatus.OSQP_SOLVED
             step_max = float(np.max(np.abs(w_try - w)))
+            decrease = f_cur - f_try
             w, f_cur, U = w_try, f_try, U_try
             y = res.y
-            if step_max < s.sqp_tol:
+            if step_max < s.sqp_tol or decrease <= s.sqp_ftol * max(abs(f_cur), 1.0):
                 break
             if s.enforce_time_budget and time.perf_counter() - t0 > budget_s:
                 break
