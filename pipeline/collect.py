@@ -10,7 +10,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from pipeline.config import to_dict
-from pipeline.evaluate import load_stack_config
+from pipeline.evaluate import load_stack_config, validate_run_arguments
 from pipeline.results import package_versions
 from pipeline.stacks import StackConfig, build_stack
 from sims.camera import CameraRig
@@ -49,14 +49,7 @@ def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None
 
 
 def run_collect(req: CollectRequest, progress: bool = True) -> dict:
-    for name in req.scenarios:
-        get_scenario(name)
-    if req.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1; got {req.episodes}")
-    if req.seed < 0:
-        raise ValueError(f"--seed must be >= 0; got {req.seed}")
-    if req.workers < 1:
-        raise ValueError(f"--workers must be >= 1; got {req.workers}")
+    validate_run_arguments(req.scenarios, req.episodes, req.seed, req.workers, req.max_steps)
     config = load_stack_config(req.config_path, req.overrides)
     meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert_stack_name(), "config": to_dict(config)}
     writer = DatasetWriter(req.out, config.camera, meta)

@@ -86,23 +86,28 @@ def best_available_stack(config: StackConfig | None = None) -> str:
     return "idm"
 
 
+def validate_run_arguments(scenarios: tuple[str, ...], episodes: int, seed: int, workers: int, max_steps: int | None) -> None:
+    """The arguments evaluate and collect share; raises ValueError naming the bad one."""
+    if not scenarios:
+        raise ValueError("--scenario: give at least one scenario")
+    for name in scenarios:
+        get_scenario(name)
+    if len(set(scenarios)) != len(scenarios):
+        raise ValueError("--scenario: a scenario is listed twice")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1; got {episodes}")
+    if seed < 0:
+        raise ValueError(f"--seed must be >= 0; got {seed}")
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1; got {workers}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1; got {max_steps}")
+
+
 def validate(req: EvaluateRequest) -> StackConfig:
     """Every argument checked before anything is written; raises ValueError naming the problem."""
     validate_stack_name(req.stack)
-    if not req.scenarios:
-        raise ValueError("--scenario: give at least one scenario")
-    for name in req.scenarios:
-        get_scenario(name)
-    if len(set(req.scenarios)) != len(req.scenarios):
-        raise ValueError("--scenario: a scenario is listed twice")
-    if req.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1; got {req.episodes}")
-    if req.seed < 0:
-        raise ValueError(f"--seed must be >= 0; got {req.seed}")
-    if req.workers < 1:
-        raise ValueError(f"--workers must be >= 1; got {req.workers}")
-    if req.max_steps is not None and req.max_steps < 1:
-        raise ValueError(f"--max-steps must be >= 1; got {req.max_steps}")
+    validate_run_arguments(req.scenarios, req.episodes, req.seed, req.workers, req.max_steps)
     if req.out.exists() and not req.out.is_dir():
         raise ValueError(f"--out {req.out} exists and is not a folder")
     config = load_stack_config(req.config_path, req.overrides)
