@@ -79,8 +79,18 @@ def train(data_dir: str | Path, config: PerceptionConfig, out_dir: str | Path, e
     model.pt go; epochs: passes over the training episodes (max_steps caps the total); seed: all
     random choices; threads: torch CPU threads.
     """
+    # Denormal floats late in training slow CPU kernels many-fold; flushing them is process-wide
+    # processor state, so it is switched back off when training ends.
+    torch.set_flush_denormal(True)
+    try:
+        return _train(data_dir, config, out_dir, epochs, seed, threads, max_steps=max_steps, resume=resume,
+                      progress=progress, command=command)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resume, progress, command) -> dict[str, Any]:
     torch.set_num_threads(threads)
-    torch.set_flush_denormal(True)  # denormal floats late in training slow CPU kernels many-fold
     seed_everything(seed)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
