@@ -12,7 +12,6 @@ and timestamps relative to the last frame's time.
 from __future__ import annotations
 
 import json
-import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,15 +20,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-# key -> (dtype kind, trailing shape or None when it depends on the camera / NMAX)
-CHUNK_KEYS = ("images", "intrinsics", "extrinsics", "timestamp", "ego_pose", "ego_control", "boxes", "box_mask",
-              "agent_future", "agent_future_mask", "ego_future", "command")
-_REQUIRED = ("images", "intrinsics", "extrinsics", "timestamp", "ego_pose", "boxes", "box_mask", "agent_future",
-             "agent_future_mask", "ego_future", "command")
+# One format, one error type and one checked chunk reader: the recorder's.
+from sims.recorder import FRAME_ARRAYS, DatasetError, load_chunk_file
 
-
-class DatasetError(ValueError):
-    """The dataset directory, manifest or a chunk file is missing or corrupt (the message names it)."""
+CHUNK_KEYS = FRAME_ARRAYS
 
 
 @dataclass(frozen=True)
@@ -81,25 +75,9 @@ def split_episodes(episodes: list[EpisodeInfo], val_fraction: float, seed: int
 
 
 def load_chunk(path: Path) -> dict[str, np.ndarray]:
-    """Load one chunk .npz fully; DatasetError names a missing, corrupt or incomplete file."""
-    if not path.is_file():
-        raise DatasetError(f"chunk file missing: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-        raise DatasetError(f"chunk file corrupt: {path} ({exc})") from exc
-    missing = [k for k in _REQUIRED if k not in data]
-    if missing:
-        raise DatasetError(f"chunk file {path} lacks arrays: {', '.join(missing)}")
-    F = data["images"].shape[0]
-    for k in _REQUIRED:
-        if data[k].shape[0] != F:
-            raise DatasetError(f"chunk file {path}: '{k}' has {data[k].shape[0]} frames, images have {F}")
-    if data["images"].dtype != np.uint8 or data["images"].ndim != 5:
-        raise DatasetError(f"chunk file {path}: images must be uint8 (F, N, H, W, 3), got "
-                           f"{data['images'].dtype} {data['images'].shape}")
-    return data
+    """Load one chunk .npz fully (the recorder's checked reader); DatasetError names a missing,
+    corrupt or incomplete file."""
+    return load_chunk_file(path)
 
 
 class ClipDataset(Dataset):

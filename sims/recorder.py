@@ -188,17 +188,28 @@ def read_manifest(root: Path) -> dict:
     return manifest
 
 
-def load_chunk(root: Path, relative: str) -> dict[str, np.ndarray]:
-    """One chunk's arrays; a missing or corrupt file is a DatasetError naming it."""
-    path = Path(root) / relative
+def load_chunk_file(path: Path) -> dict[str, np.ndarray]:
+    """One chunk's arrays, checked: DatasetError names a missing, corrupt or incomplete file."""
+    path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"missing dataset chunk: {path}")
+        raise DatasetError(f"dataset chunk missing: {path}")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
     except Exception as exc:
-        raise DatasetError(f"corrupt dataset chunk: {path} ({type(exc).__name__}: {exc})") from None
+        raise DatasetError(f"dataset chunk corrupt: {path} ({type(exc).__name__}: {exc})") from None
     missing = [k for k in FRAME_ARRAYS if k not in arrays]
     if missing:
-        raise DatasetError(f"corrupt dataset chunk: {path} lacks {', '.join(missing)}")
+        raise DatasetError(f"dataset chunk corrupt: {path} lacks {', '.join(missing)}")
+    frames = arrays["images"].shape[0]
+    for k in FRAME_ARRAYS:
+        if arrays[k].shape[0] != frames:
+            raise DatasetError(f"dataset chunk corrupt: {path}: '{k}' has {arrays[k].shape[0]} frames, images have {frames}")
+    if arrays["images"].dtype != np.uint8 or arrays["images"].ndim != 5:
+        raise DatasetError(f"dataset chunk corrupt: {path}: images must be uint8 (F, N, H, W, 3), got {arrays['images'].dtype} {arrays['images'].shape}")
     return arrays
+
+
+def load_chunk(root: Path, relative: str) -> dict[str, np.ndarray]:
+    """A chunk named relative to the dataset folder (as the manifest lists it)."""
+    return load_chunk_file(Path(root) / relative)

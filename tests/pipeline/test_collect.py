@@ -36,10 +36,10 @@ def test_missing_and_corrupt_chunks_are_named(tmp_path):
     rel = m["episodes"][0]["chunks"][0]
     path = tmp_path / "d" / rel
     path.write_bytes(b"not a zip")
-    with pytest.raises(DatasetError, match="corrupt dataset chunk: .*chunk_0000.npz"):
+    with pytest.raises(DatasetError, match="dataset chunk corrupt: .*chunk_0000.npz"):
         load_chunk(tmp_path / "d", rel)
     path.unlink()
-    with pytest.raises(DatasetError, match="missing dataset chunk"):
+    with pytest.raises(DatasetError, match="dataset chunk missing"):
         load_chunk(tmp_path / "d", rel)
     with pytest.raises(DatasetError, match="manifest not found"):
         read_manifest(tmp_path / "nowhere")
