@@ -118,40 +118,77 @@ def plot_latency(out_dir: Path, summary: dict) -> Path:
     return path
 
 
+def _camera_mosaic(rig, trace, i: int) -> np.ndarray:
+    """The six camera views re-rendered from the recorded ground truth of frame i, as a
+    (2H, 3W, 3) mosaic: FL F FR on top, BL B BR below."""
+    from sims.types import VehicleState
+
+    def state(vid, x, y, h, length, width):
+        return VehicleState(int(vid), float(x), float(y), float(h), 0.0, 0.0, 0.0, float(length), float(width), None, True, False)
+
+    e = trace["ego"][i]
+    ego = state(0, e[0], e[1], e[2], 5.0, 2.0)
+    others = tuple(state(*row) for row in trace["others"][i] if np.isfinite(row[1]))
+    img = rig.render(ego, others).images  # (6, H, W, 3) ring order F, FR, BR, B, BL, FL
+    top = np.concatenate([img[5], img[0], img[1]], axis=1)
+    bottom = np.concatenate([img[4], img[3], img[2]], axis=1)
+    return np.concatenate([top, bottom], axis=0)
+
+
 def episode_gif(out_dir: Path, episode: dict, every: int = 2, max_frames: int = 150) -> Path | None:
-    """Animated bird's-eye view of one episode following the ego: lanes, boxes, the 3 s plan."""
+    """Animated episode: the six camera views (re-rendered from the recorded world) above a
+    bird's-eye view following the ego with lanes, true boxes (blue), the boxes the planner saw
+    (red outlines: tracks for the full stack) and the 3 s plan (red line)."""
     import imageio.v2 as imageio
+
+    from sims.camera import CameraRig
 
     trace = load_trace(out_dir, episode)
     if trace is None or len(trace["ego"]) == 0:
         return None
-    lanes = _road_for(episode["scenario"], episode["seed"])
-    ego, others, plans, commands = trace["ego"], trace["others"], trace["plans"], trace["commands"]
-    fig, ax = plt.subplots(figsize=(6.4, 3.2), dpi=80)
-    images = []
-    idx = list(range(0, len(ego), every))[:max_frames]
-    for i in idx:
-        ax.clear()
-        _draw_road(ax, lanes)
-        for j in range(others.shape[1]):
-            vid, x, y, h, L, W = others[i, j]
-            if np.isfinite(x):
-                ax.add_patch(Polygon(_box(x, y, h, L, W), closed=True, facecolor="#4c72b0", edgecolor="black", lw=0.5, zorder=3))
-        ax.add_patch(Polygon(_box(ego[i, 0], ego[i, 1], ego[i, 2], 5.0, 2.0), closed=True, facecolor="#dd8452", edgecolor="black", lw=0.8, zorder=4))
-        plan = plans[i]
-        ok = np.isfinite(plan[:, 0])
-        ax.plot(plan[ok, 0], plan[ok, 1], color="#c44e52", lw=1.5, zorder=5)
-        span = max(30.0, 2.5 * ego[i, 3] + 20)
-        ax.set_xlim(ego[i, 0] - span * 0.6, ego[i, 0] + span * 1.4)
-        ax.set_ylim(ego[i, 1] + span * 0.5, ego[i, 1] - span * 0.5)
-        ax.set_aspect("equal", adjustable="box")
-        crashed = bool(trace["crashed"][i])
-        ax.set_title(f"{episode['stack']} | {episode['scenario']} seed {episode['seed']} | t={i / 10:.1f}s | {commands[i]} | v={ego[i, 3]:.1f} m/s" + (" | CRASH" if crashed else ""), fontsize=7)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        fig.canvas.draw()
-        images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
-    plt.close(fig)
+    ep = ScenarioEpisode(get_scenario(episode["scenario"]), episode["seed"])
+    try:
+        network = ep.env.unwrapped.road.network
+        lanes = lane_polylines(network)
+        rig = CameraRig()
+        rig.prepare(network)
+        ego, others, plans, commands = trace["ego"], trace["others"], trace["plans"], trace["commands"]
+        perceived = trace.get("perceived", np.zeros((len(ego), 0, 5)))
+        fig = plt.figure(figsize=(6.4, 5.6), dpi=80)
+        ax_cam = fig.add_axes([0.0, 0.52, 1.0, 0.42])
+        ax = fig.add_axes([0.02, 0.02, 0.96, 0.48])
+        images = []
+        idx = list(range(0, len(ego), every))[:max_frames]
+        for i in idx:
+            ax.clear()
+            ax_cam.clear()
+            ax_cam.imshow(_camera_mosaic(rig, trace, i))
+            ax_cam.set_axis_off()
+            _draw_road(ax, lanes)
+            for j in range(others.shape[1]):
+                vid, x, y, h, L, W = others[i, j]
+                if np.isfinite(x):
+                    ax.add_patch(Polygon(_box(x, y, h, L, W), closed=True, facecolor="#4c72b0", edgecolor="black", lw=0.5, zorder=3))
+            for x, y, h, L, W in perceived[i]:
+                if np.isfinite(x):
+                    ax.add_patch(Polygon(_box(x, y, h, L, W), closed=True, fill=False, edgecolor="#c44e52", lw=1.0, ls="--", zorder=4))
+            ax.add_patch(Polygon(_box(ego[i, 0], ego[i, 1], ego[i, 2], 5.0, 2.0), closed=True, facecolor="#dd8452", edgecolor="black", lw=0.8, zorder=4))
+            plan = plans[i]
+            ok = np.isfinite(plan[:, 0])
+            ax.plot(plan[ok, 0], plan[ok, 1], color="#c44e52", lw=1.5, zorder=5)
+            span = max(30.0, 2.5 * ego[i, 3] + 20)
+            ax.set_xlim(ego[i, 0] - span * 0.6, ego[i, 0] + span * 1.4)
+            ax.set_ylim(ego[i, 1] + span * 0.5, ego[i, 1] - span * 0.5)
+            ax.set_aspect("equal", adjustable="box")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            crashed = bool(trace["crashed"][i])
+            fig.suptitle(f"{episode['stack']} | {episode['scenario']} seed {episode['seed']} | t={i / 10:.1f}s | {commands[i]} | v={ego[i, 3]:.1f} m/s" + (" | CRASH" if crashed else ""), fontsize=8, y=0.99)
+            fig.canvas.draw()
+            images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+        plt.close(fig)
+    finally:
+        ep.close()
     path = out_dir / f"episode_{episode['scenario']}_{episode['seed']}.gif"
     imageio.mimsave(path, images, duration=0.1 * every, loop=0)
     return path

@@ -103,7 +103,13 @@ def episode_trace(record: EpisodeRecord) -> dict[str, np.ndarray]:
             others[i, j] = (o.vehicle_id, o.x, o.y, o.heading, o.length, o.width)
         plans[i, : f.plan.t_s.size, 0] = f.plan.x
         plans[i, : f.plan.t_s.size, 1] = f.plan.y
+    kp = max((len(f.perceived) for f in frames), default=0)
+    perceived = np.full((n, kp, 5), np.nan)
+    for i, f in enumerate(frames):
+        if f.perceived:
+            perceived[i, : len(f.perceived)] = np.asarray(f.perceived, dtype=float)
     trace = {
+        "perceived": perceived,
         "ego": ego,
         "others": others,
         "plans": plans,

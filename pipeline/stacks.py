@@ -154,7 +154,8 @@ class PlannerAgent:
         elif result.stats.reason:
             # Stable event names (numbers out) so the episode record counts kinds of notes.
             events = events + tuple("planner:" + re.sub(r"\d+(\.\d+)?", "N", part.strip()) for part in result.stats.reason.split(";"))
-        return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events)
+        perceived = tuple((o.x, o.y, o.heading, o.length, o.width) for o in obstacles)
+        return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events, perceived)
 
 
 def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: float) -> tuple[Trajectory, tuple[str, ...]]:

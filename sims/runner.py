@@ -68,6 +68,7 @@ class FrameRecord:
     offroad: bool
     progress_m: float
     route_completion: float
+    perceived: tuple[tuple[float, float, float, float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -233,6 +234,7 @@ def _run(episode: ScenarioEpisode, agent: Agent, sensor_fn, hooks, max_steps, st
                 offroad=offroad,
                 progress_m=progress,
                 route_completion=completion,
+                perceived=tuple(out.perceived),
             )
         )
         offroad_frames = offroad_frames + 1 if offroad else 0

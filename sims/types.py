@@ -197,3 +197,4 @@ class AgentOutput:
     status: str = "ok"
     latency_ms: dict[str, float] = field(default_factory=dict)
     events: tuple[str, ...] = ()
+    perceived: tuple[tuple[float, float, float, float, float], ...] = ()  # boxes the planner saw: (x, y, heading, length, width), world
