@@ -56,7 +56,6 @@ class PartitionGeometry:
 def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_right: torch.Tensor, *,
                        ring_width: int, units_per_half: int, base_size: int) -> PartitionGeometry:
     """Sampling positions of every unit and the inverse column -> unit map (see module doc)."""
-    B = boundary.shape[0]
     Kh, P, W = units_per_half, base_size, ring_width
     b = boundary.to(torch.float32)[:, None, None]
     pl = size_left.to(torch.float32)[:, None, None]

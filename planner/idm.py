@@ -19,7 +19,6 @@ from planner.path_tracking import path_tracking_steering
 from planner.types import (
     EgoState,
     LanePath,
-    Obstacle,
     PlanningInput,
     PlanResult,
     PlanStats,

@@ -225,8 +225,6 @@ class MpcNlp:
         ref_heading = P[sl["ref_heading"]]
         v_target = P[sl["v_target"]]
         v_nominal = P[sl["v_nominal"]]
-        edge_r = P[sl["edge_right"]]
-        edge_l = P[sl["edge_left"]]
         obs_xy = P[sl["obs_xy"]]  # (k, m, 2) row-major
         obs_head = P[sl["obs_heading"]]  # (k, m)
         obs_axes = P[sl["obs_axes"]]  # (m, 2)
