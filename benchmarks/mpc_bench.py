@@ -112,7 +112,10 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
     objective_within_1pct: share of problems with J_sqp <= 1.01 J_ipopt... in |J_ipopt| terms);
     shared_warm_start (default): IPOPT is warm-started from SQP's own starting point each
     problem (else each solver from its own previous solution); max_violation: the largest constraint
-    violation of an accepted SQP solution; problems: how many; plus sqp_osqp_plan_median_ms
+    violation of an accepted SQP solution; problems: how many; first_solve: the same times and
+    speedups for the first solve of each plan alone (from the warm start; the solve times
+    above include the escape multi-start's extra solves, which each planner runs where its
+    own plan runs into a keep-out, see MpcPlanner._escape); plus sqp_osqp_plan_median_ms
     (the whole plan() call), fallback counts per solver, and the problems compared.
     The time budget is lifted for both (a benchmark measures, it does not fall back)."""
     cfg = config if config is not None else MpcConfig()
@@ -122,6 +125,7 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
     sqp.reset()
     ipo.reset()
     t_sqp, t_ipo, t_plan, gaps, viol = [], [], [], [], []
+    first_sqp, first_ipo = [], []
     fallbacks = {"sqp_osqp": 0, "ipopt": 0}
     iters = {"sqp_osqp": [], "ipopt": []}
     signed = []
@@ -146,6 +150,9 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
         if r_i.status is not PlanStatus.INVALID_INPUT:
             t_ipo.append(r_i.stats.solve_time_ms)
             iters["ipopt"].append(r_i.stats.iterations)
+        if np.isfinite(sqp.last_first_solve_ms) and np.isfinite(ipo.last_first_solve_ms):
+            first_sqp.append(sqp.last_first_solve_ms)
+            first_ipo.append(ipo.last_first_solve_ms)
         if ok_s:
             viol.append(r_s.stats.max_violation)
         if ok_s and ok_i:
@@ -169,6 +176,11 @@ def run_mpc_bench(problems: list[PlanningInput], config: MpcConfig | None = None
         "max_violation": float(max(viol)) if viol else float("nan"),
         "problems": len(problems),
         "problems_compared": len(gaps),
+        "first_solve": {  # the solve from the warm start only, without either planner's escape solves
+            "sqp_osqp_median_ms": _pct(first_sqp, 50), "sqp_osqp_p95_ms": _pct(first_sqp, 95),
+            "ipopt_median_ms": _pct(first_ipo, 50), "ipopt_p95_ms": _pct(first_ipo, 95),
+            "speedup_median": _pct(first_ipo, 50) / _pct(first_sqp, 50), "speedup_p95": _pct(first_ipo, 95) / _pct(first_sqp, 95),
+        },
         "sqp_osqp_plan_median_ms": _pct(t_plan, 50),
         "sqp_osqp_iterations_median": _pct(iters["sqp_osqp"], 50),
         "ipopt_iterations_median": _pct(iters["ipopt"], 50),

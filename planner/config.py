@@ -108,7 +108,10 @@ class SolverConfig:
     name: "sqp_osqp" (default) or "ipopt" (the reference). sqp_iterations: most SQP
     iterations per plan; sqp_tol: stop when the step's largest entry is below this;
     sqp_ftol: ... or when an accepted step lowers the objective by less than this fraction of
-    |objective| (1e-3 stopped too early: 2x more recorded problems >1% above IPOPT, measured).
+    |objective|. Measured on the 160 recorded bench problems (with the feedback warm start of
+    planner.mpc): 4 iterations / ftol 1e-6 ran every plan to the cap, and a long tail needs
+    more; 6 / 3e-4 stops most plans after 2-3 iterations, lets the tail go on, and kept every
+    problem within 1% of IPOPT (1e-3: one above 1%).
     time_budget_ms [ms]: with enforce_time_budget, a solve that takes longer is discarded
     (fallback) and the SQP stops iterating once over it; without (the default), the work per
     plan is bounded deterministically by sqp_iterations x osqp_max_iter, an overrun is reported
@@ -121,9 +124,9 @@ class SolverConfig:
     """
 
     name: str = "sqp_osqp"
-    sqp_iterations: int = 4
+    sqp_iterations: int = 6
     sqp_tol: float = 1e-3
-    sqp_ftol: float = 1e-6
+    sqp_ftol: float = 3e-4
     time_budget_ms: float = 100.0
     enforce_time_budget: bool = False
     # OSQP's default 1e-3: every QP answer is only a step the merit check tests, so a tighter
@@ -133,6 +136,11 @@ class SolverConfig:
     osqp_eps_abs: float = 1e-3
     osqp_eps_rel: float = 1e-3
     osqp_max_iter: int = 100
+    # ADMM relaxation and how often OSQP checks termination: 1.8 / every 10 iterations (OSQP's
+    # defaults 1.6 / 25; this planner had 1.6 / 5) measured on the 160 recorded bench problems:
+    # median solve 3.8 -> 3.6 ms, p95 objective gap to IPOPT 7e-4 -> 2.5e-4 (no problem > 1%).
+    osqp_alpha: float = 1.8
+    osqp_check_termination: int = 10
     ipopt_tol: float = 1e-7
     ipopt_max_iter: int = 200
     max_violation: float = 1e-3  # 1e-2 let a 5e-3 rate-limit violation (braking near standstill) through (bench, measured)
@@ -141,13 +149,15 @@ class SolverConfig:
     def __post_init__(self) -> None:
         p = ""  # from_dict prefixes the section path
         _check(self.name in SOLVERS, p + "name", f"must be one of {SOLVERS}; got {self.name!r}")
-        for n in ("sqp_iterations", "osqp_max_iter", "ipopt_max_iter"):
+        for n in ("sqp_iterations", "osqp_max_iter", "ipopt_max_iter", "osqp_check_termination"):
             v = getattr(self, n)
             _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, p + n, f"must be an int >= 1; got {v!r}")
         _check(isinstance(self.enforce_time_budget, bool), p + "enforce_time_budget",
                f"must be true or false; got {self.enforce_time_budget!r}")
         _check(isinstance(self.compile_functions, bool), p + "compile_functions", f"must be true or false; got {self.compile_functions!r}")
         _positive(self, "sqp_tol", "sqp_ftol", "time_budget_ms", "osqp_eps_abs", "osqp_eps_rel", "ipopt_tol", "max_violation", prefix=p)
+        _check(_finite(self.osqp_alpha) and 0.0 < self.osqp_alpha < 2.0, p + "osqp_alpha",
+               f"must be a number in (0, 2); got {self.osqp_alpha!r}")
 
 
 DEFAULT_WEIGHTS: dict[str, float] = {

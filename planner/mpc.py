@@ -20,10 +20,13 @@ IPOPT therefore solve exactly the same NLP, and a benchmark can compare their ob
 SQP (real-time-iteration style): CasADi functions generated once at construction give the
 objective gradient, the constraints and their Jacobian (and the objective's Hessian, which
 for the convex terms of planner.costs is constant in w, so it is evaluated once per plan).
-One `osqp.OSQP` object is set up once with the fixed sparsity pattern; each iteration calls
+One `osqp.OSQP` object is set up once with the fixed sparsity pattern (bound rows only for
+variables with a finite bound that can be active: x_0, speeds, inputs); each iteration calls
 `update(q, l, u, Ax[, Px])`, warm-starts with the last duals, solves and checks the status.
-The primal guess is the previous solution shifted by the elapsed frames and rolled out from the
-current state. After the last iteration the inputs are clipped to their bounds and rolled
+Trial points of the line search are projected and evaluated by one compiled CasADi function.
+The primal guess is the better (by objective) of the previous solution's inputs shifted by the
+elapsed frames and replayed from the current state, and its motion tracked with feedback from
+the current state. After the last iteration the inputs are clipped to their bounds and rolled
 out through the exact model, so the returned trajectory is dynamically consistent (the
 violation reported is that of the returned point).
 
@@ -291,9 +294,19 @@ class MpcNlp:
         self.f_sym, self.g_sym, self.w_sym, self.p_sym = f, g, w, P
 
         jac_g = ca.jacobian(g, w)
-        A = ca.vertcat(jac_g, ca.SX.eye(self.nw))  # constraints, then the variable bounds
         H = ca.triu(ca.hessian(f, w)[0])
         self.hessian_constant = not ca.depends_on(H, w)
+        # The QP's bound rows: only variables with a finite bound (x_0, which is fixed, the
+        # speeds, the inputs) and the slacks unless their `>= 0` is redundant in the QP (see
+        # `_slack_bounds_redundant`). Free rows only cost ADMM time (measured: the QP shrinks
+        # from 814 to 514 rows, ~15% less time per QP).
+        v_idx = self.ix + NX * np.arange(1, n + 1) + V
+        bidx = np.concatenate([np.arange(NX), v_idx, np.arange(self.iu, self.iso)])
+        if not self._slack_bounds_redundant(f, w, P, H):
+            bidx = np.concatenate([bidx, np.arange(self.iso, self.nw)])
+        self.qp_bound_idx = np.sort(bidx)
+        self.n_qp_rows = self.ng + self.qp_bound_idx.size
+        A = ca.vertcat(jac_g, ca.SX.eye(self.nw)[self.qp_bound_idx.tolist(), :])  # constraints, then the bound rows
         self.A_sparsity = A.sparsity()
         self.P_sparsity = H.sparsity()
         f_fun = ca.Function("mpc_objective", [w, P], [f])
@@ -308,13 +321,126 @@ class MpcNlp:
                 self.notes.append(note)
             else:
                 g_fun, _ = compile_function(g_fun)
+                # The objective (start and end of every solve) and the Hessian (once per solve):
+                # ~30 us each interpreted, a few compiled.
+                f_fun, _ = compile_function(f_fun)
+                hess_fun, _ = compile_function(hess_fun)
+        proj_fun = self._projection_function(ca.Function("g_sym", [w, P], [g]), ca.Function("f_sym", [w, P], [f]))
+        if config.solver.compile_functions and not self.notes:
+            proj_fun, note = compile_function(proj_fun)
+            if note:
+                self.notes.append(note)
         self.f_fun, self.g_fun, self.terms_fun = Evaluator(f_fun), Evaluator(g_fun), Evaluator(terms_fun)
         self.qp_fun, self.hess_fun = Evaluator(qp_fun), Evaluator(hess_fun)
+        self.proj_fun = Evaluator(proj_fun)
+        track_fun = self._tracking_function()
+        if config.solver.compile_functions and not self.notes:
+            track_fun, _ = compile_function(track_fun)
+        self.track_fun = Evaluator(track_fun)
         self._ipopt = None
 
         # Shift maps (index of the source entry for each entry of a shifted vector), built per
         # shift size on demand; cached because the layout never changes.
         self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _slack_bounds_redundant(self, f: ca.SX, w: ca.SX, P: ca.SX, H: ca.SX) -> bool:
+        """True when the slacks' `s >= 0` can be left out of the QP: each slack enters the
+        objective only as c s^2 (c > 0; no linear part, no cross term) and one constraint family
+        it relaxes (the keep-out `h + s >= 1`, the edge rows `lat -+ s`, by construction of g).
+        Then the QP's best slack, given the rest of the step, is max(0, the violation) >= 0:
+        the bound is never active. Checked on the symbolic Hessian's sparsity and, for the
+        linear part, at random points (the cost terms are user-swappable)."""
+        if not self.hessian_constant:
+            return False
+        iso = self.iso
+        Hf = ca.hessian(f, w)[0]
+        sp_ = Hf.sparsity()
+        rows, cols = np.array(sp_.get_triplet()[0]), np.array(sp_.get_triplet()[1])
+        slack_entry = (rows >= iso) | (cols >= iso)
+        if np.any(slack_entry & (rows != cols)):
+            return False
+        grad_s = ca.gradient(f, w)[iso:]
+        fn = ca.Function("slack_check", [w, P], [grad_s, ca.diag(Hf)[iso:]])
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            wv = rng.normal(size=self.nw) * 3.0
+            wv[iso:] = 0.0
+            pv = rng.uniform(0.0, 2.0, size=P.shape[0])
+            gs, hs = (np.asarray(a).ravel() for a in fn(wv, pv))
+            if np.any(np.abs(gs) > 1e-12) or np.any(hs <= 0.0):
+                return False
+        return True
+
+    def _clipped_rollout(self, command, x0: ca.SX, u_prev: ca.SX) -> tuple[list, list]:
+        """Symbolic rollout of `project`'s clipping (rate limits, boxes, the braking envelope,
+        speed in [0, v_max]) and exact model from x0. command(k, x, y, psi, v) -> the wanted
+        (acceleration, steering) at stage k. Returns the state and input lists (flat)."""
+        cfg, lim = self.config, self.config.limits
+        dt, half_l = cfg.dt_s, 0.5 * cfg.wheelbase_m
+        vmax = lim.speed_max_mps
+        da, dd = lim.jerk_max_mps3 * dt, lim.steer_rate_max_radps * dt
+        x, y, psi, v = x0[0], x0[1], x0[2], x0[3]
+        a_prev, d_prev = u_prev[0], u_prev[1]
+        X, U = [x, y, psi, v], []
+        for k in range(self.n):
+            a_cmd, d_cmd = command(k, x, y, psi, v)
+            a_env = -0.9 * ca.sqrt(2.0 * lim.jerk_max_mps3 * ca.fmax(v, 0.0))
+            a = ca.fmin(ca.fmin(ca.fmax(ca.fmax(ca.fmax(a_cmd, a_prev - da), lim.accel_min_mps2), a_env), a_prev + da),
+                        lim.accel_max_mps2)
+            d = ca.fmin(ca.fmin(ca.fmax(ca.fmax(d_cmd, d_prev - dd), -lim.steer_max_rad), d_prev + dd), lim.steer_max_rad)
+            a = ca.fmin(ca.fmax(a, -v / dt), (vmax - v) / dt)
+            U += [a, d]
+            a_prev, d_prev = a, d
+            b = ca.atan(0.5 * ca.tan(d))
+            x = x + v * ca.cos(psi + b) * dt
+            y = y + v * ca.sin(psi + b) * dt
+            psi = psi + v * ca.sin(b) / half_l * dt
+            v = ca.fmin(ca.fmax(v + a * dt, 0.0), vmax)
+            X += [x, y, psi, v]
+        return X, U
+
+    def _projection_function(self, g_fun: ca.Function, f_fun: ca.Function) -> ca.Function:
+        """`mpc_project(U, x0, p) -> (w, f(w))`: `project` as one CasADi function (the same
+        clipping order, rollout and minimal slacks), so the SQP's line search costs one
+        compiled call per trial point instead of a Python rollout plus two evaluations
+        (measured: 0.2 ms per point in Python, 0.03 ms compiled)."""
+        Us = ca.SX.sym("U", NU * self.n)
+        x0 = ca.SX.sym("x0", NX)
+        P = ca.SX.sym("p", self.param_layout.size)
+        sl = self.param_slices
+        X, U = self._clipped_rollout(lambda k, *_: (Us[NU * k + ACC], Us[NU * k + STEER]), x0, P[sl["u_prev"]])
+        w0 = ca.vertcat(*X, *U, ca.SX.zeros(self.nw - self.iso))
+        g = g_fun(w0, P)
+        s_obs = ca.fmax(0.0, 1.0 - g[self.ig_obs: self.ig_edge])
+        lat = g[self._edge_right_rows.tolist()]  # with zero slack both edge rows equal the lateral offset
+        s_edge = ca.fmax(0.0, ca.fmax(lat - P[sl["edge_right"]], -P[sl["edge_left"]] - lat))
+        w = ca.vertcat(*X, *U, s_obs, s_edge)
+        return ca.Function("mpc_project", [Us, x0, P], [w, f_fun(w, P)])
+
+    def _tracking_function(self) -> ca.Function:
+        """`mpc_track(U_ref, X_ref, x0, p) -> U`: inputs that follow a reference motion
+        (X_ref (N+1, 4) flat, U_ref (N, 2) flat: the previous solution shifted) from x0 with
+        feedforward plus feedback, through `project`'s clipping: the warm start.
+
+        Why: the ego never starts exactly on the last plan (the smoother and the tracking
+        controller lag it by ~0.01-0.02 rad of heading, measured), and the shifted inputs
+        replayed open loop from the real state drift ~1 m sideways over 3 s, into neighbours'
+        keep-outs: that warm start was 19% above the solution's objective (median over the
+        recorded bench problems) and cost the SQP an extra iteration."""
+        Ur = ca.SX.sym("U_ref", NU * self.n)
+        Xr = ca.SX.sym("X_ref", NX * (self.n + 1))
+        x0 = ca.SX.sym("x0", NX)
+        P = ca.SX.sym("p", self.param_layout.size)
+
+        def command(k, x, y, psi, v):
+            xr, yr, pr, vr = (Xr[NX * k + i] for i in range(NX))
+            e = -ca.sin(pr) * (x - xr) + ca.cos(pr) * (y - yr)
+            a = Ur[NU * k + ACC] + 0.5 * (vr - v)
+            d = Ur[NU * k + STEER] - (psi - pr) - ca.atan(0.5 * e / (ca.fmax(v, 0.0) + 1.0))
+            return a, d
+
+        _, U = self._clipped_rollout(command, x0, P[self.param_slices["u_prev"]])
+        return ca.Function("mpc_track", [Ur, Xr, x0, P], [ca.vertcat(*U)])
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -360,6 +486,18 @@ class MpcNlp:
         return X, U
 
     def project(self, U: np.ndarray, data: ProblemData) -> np.ndarray:
+        """`project_reference` (which documents it), evaluated by one compiled CasADi function."""
+        return self.project_eval(U, data)[0]
+
+    def project_eval(self, U: np.ndarray, data: ProblemData) -> tuple[np.ndarray, float]:
+        """(`project(U, data)`, its objective): one call of the CasADi projection function.
+        The point is a fresh array. Unlike `project_reference`, a NaN input is clipped to a
+        bound (fmin / fmax skip NaN): callers check their inputs (the SQP rejects non-finite
+        QP steps before projecting)."""
+        w, f = self.proj_fun(np.asarray(U, dtype=float).ravel(), data.x0, data.p)
+        return w.copy(), float(f[0])
+
+    def project_reference(self, U: np.ndarray, data: ProblemData) -> np.ndarray:
         """A primal point from inputs U (N, 2): clipped, in order, to the rate limits (from
         u_prev), their bounds and so that speed stays in [0, v_max], rolled out exactly from x0,
         slacks set to the smallest feasible values. The result satisfies dynamics, bounds, rate
@@ -440,8 +578,10 @@ class MpcNlp:
         return U
 
     def shift_maps(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """Index maps (for w and for the OSQP duals [g rows, bound rows]) that advance a
-        solution by `steps` stages, holding the last stage."""
+        """Index maps (for w and for the OSQP duals [g rows, bound rows of qp_bound_idx]) that
+        advance a solution by `steps` stages, holding the last stage. y_map indexes the duals
+        with one 0 appended (`np.append(y, 0.0)[y_map]`): a bound row whose source variable
+        has no bound row (x_0's position from a free x_k) starts at 0."""
         if steps in self._shift_cache:
             return self._shift_cache[steps]
         n, m = self.n, self.m
@@ -454,7 +594,10 @@ class MpcNlp:
                                 stage_block(self.iso, n, m), stage_block(self.ise, n, 1)])
         g_map = np.concatenate([stage_block(self.ig_dyn, n, NX), stage_block(self.ig_rate, n, NU),
                                 stage_block(self.ig_obs, n, m), stage_block(self.ig_edge, n, 2)])
-        y_map = np.concatenate([g_map, self.ng + w_map])
+        row_of = np.full(self.nw, -1)
+        row_of[self.qp_bound_idx] = self.ng + np.arange(self.qp_bound_idx.size)
+        b_map = row_of[w_map[self.qp_bound_idx]]
+        y_map = np.concatenate([g_map, np.where(b_map >= 0, b_map, self.n_qp_rows)])
         self._shift_cache[steps] = (w_map, y_map)
         return w_map, y_map
 
@@ -790,6 +933,10 @@ class MpcPlanner:
         else:
             self.nlp.ipopt()
         self.last_problem: ProblemData | None = None
+        # [ms] solve time of the first solve of the last plan (from the warm start), without
+        # the escape solves that `solve_time_ms` of the plan's stats adds: benchmarks compare
+        # single solves with it (NaN when the last plan did not reach the solver).
+        self.last_first_solve_ms: float = float("nan")
 
     def reset(self) -> None:
         self.state = None
@@ -811,7 +958,8 @@ class MpcPlanner:
         self._osqp = osqp.OSQP()
         self._osqp.setup(P, np.zeros(nlp.nw), A, -np.ones(A.shape[0]), np.ones(A.shape[0]),
                          verbose=False, eps_abs=s.osqp_eps_abs, eps_rel=s.osqp_eps_rel, max_iter=s.osqp_max_iter,
-                         polishing=False, warm_starting=True, adaptive_rho=True, check_termination=5)
+                         polishing=False, warm_starting=True, adaptive_rho=True, check_termination=s.osqp_check_termination,
+                         alpha=s.osqp_alpha)
 
     # -- the step -----------------------------------------------------------------------------
 
@@ -845,7 +993,9 @@ class MpcPlanner:
             self.last_problem = data
             notes.extend(data.notes)
             w0, y0 = self._warm_start(inp.time_s, data)
+            self.last_first_solve_ms = float("nan")
             outcome = self._solve(data, w0, y0)
+            self.last_first_solve_ms = outcome.solve_time_ms
             outcome = self._escape(data, outcome)
         except Exception as exc:  # numerical trouble in CasADi/OSQP must become a fallback
             data, outcome = None, SolveOutcome(False, None, reason=f"solver exception: {exc!r}")
@@ -867,26 +1017,62 @@ class MpcPlanner:
 
     def _escape(self, data: ProblemData, outcome: SolveOutcome) -> SolveOutcome:
         """Multi-start for emergencies: when the solve failed, or its plan runs deep into an
-        obstacle's keep-out, solve again from guesses that track the reference shifted one lane
-        width to the left and to the right, and keep the best solved plan (lowest objective).
+        obstacle's keep-out (or sits on a keep-out's saddle, see SADDLE_SLACK), solve again
+        from guesses that track the reference shifted one lane width to the left and to the
+        right, and keep the best solved plan (lowest objective). The solve time reported is
+        that of all three solves.
 
         Why: a car dead ahead on the ego's line is a saddle of the keep-out (no lateral
         gradient on its centreline), and braking alone could not avoid it: from the straight
         guess the SQP converged to braking a little and driving through the car (measured).
-        Deterministic; costs two more solves, only in those frames."""
+        Deterministic; costs two more solves, only in those frames. (Shorter solves from the
+        escape guesses, only the best one iterating on, were tried: from a guess deep in a
+        keep-out the objective falls by 30x over 6 iterations, so the ranking after 2-4 is
+        not the final one, measured: 1 of 160 bench problems 22% above IPOPT.)"""
         nlp = self.nlp
-        if outcome.ok and float(np.max(outcome.w[nlp.iso: nlp.ise], initial=0.0)) <= self.ESCAPE_SLACK:
+        if outcome.ok and not self._needs_escape(outcome.w, data):
             return outcome
-        best = outcome
+        best, spent = outcome, outcome.solve_time_ms
         for off in (-data.lane_width_m, data.lane_width_m):
             w0 = nlp.project(nlp.tracking_guess(data, off), data)
             cand = self._solve(data, w0, None)
+            spent += cand.solve_time_ms
             if cand.ok and (not best.ok or cand.objective < best.objective):
                 best = cand
-        if best is not outcome:
-            note = "; ".join(r for r in (best.reason, "escape guess used") if r)
-            best = dataclasses.replace(best, reason=note, solve_time_ms=best.solve_time_ms + outcome.solve_time_ms)
-        return best
+        if best is outcome:
+            return dataclasses.replace(outcome, solve_time_ms=spent)
+        note = "; ".join(r for r in (best.reason, "escape guess used") if r)
+        return dataclasses.replace(best, reason=note, solve_time_ms=spent)
+
+    # ... and so does a shallower intrusion (normalised slack above this) whose deepest point
+    # lies on the keep-out's centreline (|lateral| / lateral semi-axis below SADDLE_LATERAL):
+    # there the keep-out has no lateral gradient, and the SQP (whose QP Hessian has no
+    # constraint curvature) stays on that saddle, braking, where IPOPT swerves: measured on
+    # the recorded bench problems, 40-160% above IPOPT's objective in 9 of 160 frames, all
+    # with |lateral| / axis < 0.003, while intrusions off the centreline (following at a
+    # headway, passing) matched IPOPT; 0.02 / 0.05 add an escape in ~10% of frames. SQP only.
+    SADDLE_SLACK = 0.02
+    SADDLE_LATERAL = 0.05
+
+    def _needs_escape(self, w: np.ndarray, data: ProblemData) -> bool:
+        nlp = self.nlp
+        s = w[nlp.iso: nlp.ise]
+        if s.size == 0:
+            return False
+        j_max = int(np.argmax(s))
+        s_max = float(s[j_max])
+        if s_max > self.ESCAPE_SLACK:
+            return True
+        if s_max <= self.SADDLE_SLACK or self.config.solver.name == "ipopt":
+            return False  # IPOPT's exact Hessian has the keep-out's negative curvature: no saddle trap
+        k, j = divmod(j_max, nlp.m)  # slack (k = 1..N, slot j) at k - 1, j
+        sl = nlp.param_slices
+        ox, oy = data.p[sl["obs_xy"]][2 * j_max: 2 * j_max + 2]
+        th = data.p[sl["obs_heading"]][j_max]
+        b = data.p[sl["obs_axes"]][2 * j + 1]
+        x, y = w[nlp.ix + NX * (k + 1)], w[nlp.ix + NX * (k + 1) + 1]
+        lat = -math.sin(th) * (x - ox) + math.cos(th) * (y - oy)
+        return abs(lat) < self.SADDLE_LATERAL * b
 
     def _invalid_reason(self, inp: PlanningInput) -> str | None:
         ego = inp.ego
@@ -912,15 +1098,21 @@ class MpcPlanner:
         if steps is None:
             return nlp.project(nlp.tracking_guess(data), data), None
         w_map, y_map = nlp.shift_maps(steps)
-        _, U = nlp.unpack(st.w[w_map])
-        w0 = nlp.project(U, data)
+        X, U = nlp.unpack(st.w[w_map])
+        # Two guesses from the shifted solution, the better kept: its inputs replayed, and its
+        # motion tracked with feedback from the real state (see MpcNlp._tracking_function).
+        w0, f0 = nlp.project_eval(U, data)
+        U_fb = nlp.track_fun(U.ravel(), X.ravel(), data.x0, data.p)[0]
+        w1, f1 = nlp.project_eval(U_fb, data)
+        if f1 < f0 or not np.isfinite(f0):
+            w0 = w1
         y0 = None
         if st.y is not None:
-            y0 = st.y[y_map]
+            y0 = np.append(st.y, 0.0)[y_map]
             # Obstacle slots follow their (id, forecast) key; a new key starts with zero duals.
             old = {k: j for j, k in enumerate(st.slot_keys)}
             obs_rows = nlp.ig_obs + nlp.m * np.arange(nlp.n)[:, None] + np.arange(nlp.m)[None, :]  # (N, M)
-            src_rows = st.y[y_map][obs_rows]  # shifted, in old slot order
+            src_rows = y0[obs_rows].copy()  # shifted, in old slot order
             new_obs = np.zeros_like(src_rows)
             for j, key in enumerate(data.slot_keys):
                 if key in old:
@@ -947,6 +1139,8 @@ class MpcPlanner:
         budget_s = s.time_budget_ms * 1e-3
         bounds = nlp.bounds(data)
         lbg, ubg, lbx, ubx = bounds
+        bidx = nlp.qp_bound_idx
+        lbx_b, ubx_b = lbx[bidx], ubx[bidx]
         w = w0.copy()
         f_cur = nlp.objective(w, data)
         _, U = nlp.unpack(w)
@@ -961,13 +1155,14 @@ class MpcPlanner:
             if not nlp.hessian_constant and it > 1:
                 Px = nlp.hess_fun(w, data.p)[0].copy()
             grad, g, Ax = nlp.qp_fun(w, data.p)
-            l = np.concatenate([lbg - g, lbx - w])
-            u = np.concatenate([ubg - g, ubx - w])
+            wb = w[bidx]
+            l = np.concatenate([lbg - g, lbx_b - wb])
+            u = np.concatenate([ubg - g, ubx_b - wb])
             if it == 1 or not nlp.hessian_constant:
                 qp.update(q=grad, l=l, u=u, Px=Px, Ax=Ax)
             else:
                 qp.update(q=grad, l=l, u=u, Ax=Ax)
-            qp.warm_start(x=np.zeros(nlp.nw), y=y if y is not None else np.zeros(nlp.ng + nlp.nw))
+            qp.warm_start(x=np.zeros(nlp.nw), y=y if y is not None else np.zeros(nlp.n_qp_rows))
             res = qp.solve(raise_error=False)
             status = res.info.status_val
             # OSQP 1.x returns a finite but meaningless x when infeasible: the status decides.
@@ -982,8 +1177,7 @@ class MpcPlanner:
             step_ok = False
             for frac in (1.0, 0.5, 0.25):
                 U_try = U + frac * (U_step - U)
-                w_try = nlp.project(U_try, data)
-                f_try = nlp.objective(w_try, data)
+                w_try, f_try = nlp.project_eval(U_try, data)
                 if np.isfinite(f_try) and f_try <= f_cur + 1e-9 * max(1.0, abs(f_cur)):
                     step_ok = True
                     break

@@ -245,3 +245,52 @@ def _assert_comfortable(tr):
     assert np.all(np.abs(np.diff(a)) / tr.dt_s <= 4.13)
     assert np.all(tr.speed >= 0.0)
     assert tr.is_finite()
+
+
+# -- solver internals ------------------------------------------------------------------------
+
+
+def test_compiled_projection_matches_python_rollout(sqp_planner):
+    """`project` (one CasADi function) is `project_reference` (the Python rollout) exactly,
+    also for inputs far outside the bounds and rate limits, and returns its objective."""
+    nlp = sqp_planner.nlp
+    car = constant_velocity_obstacle(7, 30.0, 4.0, 15.0)
+    sqp_planner.reset()
+    sqp_planner.plan(_inp(obstacles=[car]))
+    data = sqp_planner.last_problem
+    rng = np.random.default_rng(0)
+    for scale in (0.0, 0.3, 3.0):
+        U = nlp.tracking_guess(data) + scale * rng.normal(size=(nlp.n, 2)) * [3.0, 0.3]
+        w_ref = nlp.project_reference(U, data)
+        w, f = nlp.project_eval(U, data)
+        np.testing.assert_allclose(w, w_ref, rtol=1e-12, atol=1e-12)
+        assert f == pytest.approx(nlp.objective(w_ref, data), rel=1e-12)
+
+
+def test_qp_leaves_out_free_and_redundant_bound_rows(sqp_planner):
+    """The QP's bound rows: x_0, the speeds and the inputs only (positions and headings are
+    free; the slacks' >= 0 is redundant for the quadratic slack costs), and the dual shift map
+    stays inside them (one appended zero for rows without a source)."""
+    nlp = sqp_planner.nlp
+    assert nlp.qp_bound_idx.size == 4 + nlp.n + 2 * nlp.n
+    assert nlp.n_qp_rows == nlp.ng + nlp.qp_bound_idx.size
+    assert nlp.A_sparsity.size1() == nlp.n_qp_rows
+    for steps in (1, 3, nlp.n):
+        w_map, y_map = nlp.shift_maps(steps)
+        assert w_map.size == nlp.nw and y_map.size == nlp.n_qp_rows
+        assert y_map.min() >= 0 and y_map.max() <= nlp.n_qp_rows
+
+
+def test_car_dead_ahead_on_the_centreline_is_not_a_saddle_trap(sqp_planner, ipopt_planner):
+    """A car 30 m ahead on the ego's own line, 5 m/s slower: the keep-out has no lateral
+    gradient on its centreline, so without the saddle escape the SQP braked along it at 73%
+    above IPOPT's objective (measured); with it, both find the same plan."""
+    car = constant_velocity_obstacle(7, 30.0, 4.0, 20.0)
+    inp = _inp(ego=EgoState(0.0, 4.0, 0.0, 25.0), obstacles=[car])
+    sqp_planner.reset()
+    ipopt_planner.reset()
+    rs, ri = sqp_planner.plan(inp), ipopt_planner.plan(inp)
+    assert rs.status in SOLVED and ri.status in SOLVED
+    assert "escape guess used" in rs.stats.reason
+    js, ji = sum(rs.stats.cost_terms.values()), sum(ri.stats.cost_terms.values())
+    assert js <= 1.01 * ji, (js, ji)
