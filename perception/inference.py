@@ -82,10 +82,14 @@ class FlowADPerception:
         self.score_threshold = float(score_threshold)
         self.max_detections = max_detections
         self.state = PerceptionState()
+        # The last frame's scene features for a learned planner (planner.learned.SCENE_KEYS but
+        # ego_poses), batch 1; None before the first frame and after a rejected one.
+        self.last_scene_features: dict[str, torch.Tensor | None] | None = None
 
     def reset(self) -> None:
         """Forget the cached history (call at every episode start)."""
         self.state = PerceptionState()
+        self.last_scene_features = None
 
     def validate(self, images, intrinsics, extrinsics, ego_poses_history, timestamp) -> tuple:
         m = self.config.model
@@ -128,6 +132,15 @@ class FlowADPerception:
 
     @torch.no_grad()
     def step(self, images, intrinsics, extrinsics, ego_poses_history, timestamp) -> Detections:
+        """One frame: validate, encode it once, decode over the cached history -> Detections."""
+        out = self.forward_frame(images, intrinsics, extrinsics, ego_poses_history, timestamp)
+        return self._to_detections(out, self.state.last_timestamp)
+
+    @torch.no_grad()
+    def forward_frame(self, images, intrinsics, extrinsics, ego_poses_history, timestamp) -> dict:
+        """As `step`, but returns the model's raw decode output (batch 1), e.g. for caching
+        training features of a learned planner exactly as the stack computes them."""
+        self.last_scene_features = None
         img, intr, extr, poses3, ts = self.validate(images, intrinsics, extrinsics, ego_poses_history, timestamp)
         origin = poses3[-1, :2].copy()
         frame = self.encode(img, intr, extr, poses3, ts)
@@ -138,7 +151,8 @@ class FlowADPerception:
         frames = [self.state.frames[0]] * (T - len(self.state.frames)) + self.state.frames
         frames = [_shift(f, origin, ts) for f in frames]
         out = self.model.decode(frames)
-        return self._to_detections(out, ts)
+        self.last_scene_features = dict(out["planning"])
+        return out
 
     def _to_detections(self, out: dict, ts: float) -> Detections:
         scores = torch.sigmoid(out["logits"][-1, 0])

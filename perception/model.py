@@ -225,10 +225,12 @@ class FlowADModel(nn.Module):
                 if delta is not None:
                     fused = fused + scatter_tokens(delta[:, i], geom, h)
                 flats_cur[lvl] = _ring_flat(fused, N)
+            summary = tok.mean(dim=4) + sum(p.mean(dim=4) for p in preds)  # (B, L, 2, Kh, C)
             if self.enhancement:
-                summary = tok.mean(dim=4) + sum(p.mean(dim=4) for p in preds)  # (B, L, 2, Kh, C)
                 flow_tokens = (self.unit_proj(summary.reshape(B, Lf, self.U, C)) + self.unit_embed).reshape(B, -1, C)
                 col_units = {lvl: cur.geoms[lvl].col_unit for lvl in self.flow_levels}
+
+        planning = self._planning_context(cur, flats_cur, summary if self.flow_levels else None)
 
         # Head context: channels-last features of every frame, the current one fused.
         flats = [f.flats for f in frames[:-1]]
@@ -265,8 +267,30 @@ class FlowADModel(nn.Module):
             logits.append(logit)
             boxes.append(box)
         traj, mode_logits = self.motion(query, box)
+        planning.update(agent_queries=query, agent_boxes=self._normalise(box), agent_logits=logits[-1].detach())
         return {"logits": torch.stack(logits), "boxes": torch.stack(boxes), "motion": traj,
-                "mode_logits": mode_logits, "aux": aux}
+                "mode_logits": mode_logits, "aux": aux, "planning": planning}
+
+    def _planning_context(self, cur: FrameState, flats_cur: list[torch.Tensor], summary: torch.Tensor | None) -> dict[str, Any]:
+        """Scene features a learned ego planner reads (region-level enhancement, paper 3.3).
+
+        regions (B, W, C): the current frame's coarsest-level ring (flow-fused where flow runs on
+        it), averaged over rows, one token per ring column (camera-major, left to right);
+        region_flow (B, W, C) or None: the flow-unit summary covering each column (zero where no
+        unit does), None without flow on the coarsest level. The planner concatenates the two and
+        reduces them (its own weights); agent queries/boxes are added by decode.
+        """
+        lvl = NUM_LEVELS - 1
+        B, N, C, h, w = cur.feats[lvl].shape
+        regions = flats_cur[lvl].reshape(B, N, h, w, C).mean(2).reshape(B, N * w, C)
+        region_flow = None
+        if summary is not None and lvl in self.flow_levels:
+            i = self.flow_levels.index(lvl)
+            units = summary.reshape(B, summary.shape[1], self.U, C)[:, i]  # (B, U, C)
+            col_unit = cur.geoms[lvl].col_unit  # (B, W)
+            gathered = torch.gather(units, 1, col_unit.clamp_min(0)[..., None].expand(B, col_unit.shape[1], C))
+            region_flow = gathered * (col_unit >= 0)[..., None].to(gathered.dtype)
+        return {"regions": regions, "region_flow": region_flow}
 
     def _normalise(self, box: torch.Tensor) -> torch.Tensor:
         r = self.config.model.detection_range_m

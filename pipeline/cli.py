@@ -74,6 +74,19 @@ def build_parser() -> argparse.ArgumentParser:
     ol.add_argument("--seed", type=int, default=0, help="the training seed (selects its held-out episodes)")
     ol.add_argument("--threads", type=int, default=2)
 
+    ol.add_argument("--planner", type=Path, default=None, help="learned planner checkpoint (egoflow train-planner): adds the planning metrics")
+
+    tp = sub.add_parser("train-planner", help="train the learned planner by imitation on a dataset, on a perception checkpoint's features")
+    tp.add_argument("--perception", required=True, type=Path, help="perception checkpoint whose features the planner reads")
+    tp.add_argument("--data", required=True, type=Path)
+    tp.add_argument("--out", required=True, type=Path)
+    tp.add_argument("--config", type=Path, default=Path("configs/learned/default.toml"))
+    tp.add_argument("--steps", type=int, default=None, help="training steps (default: the config's train.steps)")
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--threads", type=int, default=2)
+    tp.add_argument("--cache", type=Path, default=None, help="folder to keep the perception features in (reused by later runs)")
+    tp.add_argument("--no-progress", action="store_true")
+
     ab = sub.add_parser("ablation", help="train + evaluate perception configs over seeds: ablation.md/json")
     ab.add_argument("--data", required=True, type=Path)
     ab.add_argument("--out", required=True, type=Path)
@@ -82,9 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--steps", type=int, default=1200)
     ab.add_argument("--threads", type=int, default=1)
 
-    cmp_ = sub.add_parser("compare", help="side-by-side tables and plots of evaluate folders")
-    cmp_.add_argument("folders", nargs="+", type=Path)
+    cmp_ = sub.add_parser("compare", help="side-by-side tables and plots of evaluate folders (or of stacks it runs itself)")
+    cmp_.add_argument("folders", nargs="*", type=Path, help="result folders of egoflow evaluate")
     cmp_.add_argument("--out", required=True, type=Path)
+    cmp_.add_argument("--stacks", default=None, help="comma-separated stacks to evaluate first, into OUT/runs/<stack> (resumable)")
+    cmp_.add_argument("--scenario", type=_scenario_list, default=None, help="with --stacks: scenarios (default: the whole suite)")
+    cmp_.add_argument("--episodes", type=int, default=10, help="with --stacks: seeded episodes per scenario per stack")
+    cmp_.add_argument("--seed", type=int, default=0)
+    cmp_.add_argument("--workers", type=int, default=1)
+    cmp_.add_argument("--config", type=Path, default=None)
+    cmp_.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    cmp_.add_argument("--no-progress", action="store_true")
 
     bench = sub.add_parser("bench", help="performance suite: bench.json and bench.md")
     bench.add_argument("--out", type=Path, default=Path("results/bench"))
@@ -160,6 +181,31 @@ def _train(args) -> int:
     return 0
 
 
+def _train_planner(args) -> int:
+    import dataclasses
+    import json
+
+    from pipeline.learned_training import train_planner
+    from planner.learned import LearnedConfigFile
+
+    if not (args.data / "manifest.json").is_file():
+        raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
+    if not args.perception.is_file():
+        raise ValueError(f"--perception {args.perception}: no such file")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1; got {args.threads}")
+    config = LearnedConfigFile.from_toml(args.config)
+    if args.steps is not None:
+        if args.steps < 1:
+            raise ValueError(f"--steps must be >= 1; got {args.steps}")
+        config = dataclasses.replace(config, train=dataclasses.replace(config.train, steps=args.steps))
+    manifest = train_planner(args.perception, args.data, args.out, config, seed=args.seed, threads=args.threads,
+                             progress=not args.no_progress, command="egoflow " + " ".join(sys.argv[1:]), cache_dir=args.cache)
+    print(json.dumps(manifest["metrics"]["planning"], indent=2))
+    print(f"planner: {args.out / 'planner.pt'}")
+    return 0
+
+
 def _open_loop(args) -> int:
     import json
 
@@ -175,8 +221,12 @@ def _open_loop(args) -> int:
     path = args.out / "metrics.json"
     merged = json.loads(path.read_text()) if path.is_file() else {}
     merged["tracking"] = result["tracking"]
+    if args.planner is not None:
+        from pipeline.learned_training import open_loop_planning
+
+        result["planning"] = merged["planning"] = open_loop_planning(args.checkpoint, args.planner, args.data, split=args.split, threads=args.threads)
     write_json(path, merged)
-    print(json.dumps({k: result[k] for k in ("detection", "motion", "tracking") if k in result}, indent=2))
+    print(json.dumps({k: result[k] for k in ("detection", "motion", "tracking", "planning") if k in result}, indent=2))
     print(f"metrics: {args.out / 'metrics.json'}")
     return 0
 
@@ -205,7 +255,25 @@ def _ablation(args) -> int:
 def _compare(args) -> int:
     from pipeline.compare import markdown, run_compare
 
-    comp = run_compare(list(args.folders), args.out)
+    folders = list(args.folders)
+    if args.stacks:
+        from pipeline.evaluate import EvaluateRequest, run_evaluate, validate
+        from pipeline.stacks import validate_stack_name
+        from sims.scenarios import SCENARIOS
+
+        stacks = [s.strip() for s in args.stacks.split(",") if s.strip()]
+        scenarios = args.scenario or tuple(SCENARIOS)
+        requests = [EvaluateRequest(stack, scenarios, args.episodes, args.seed, args.out / "runs" / stack, args.workers,
+                                    args.config, tuple(args.set)) for stack in stacks]
+        for req in requests:  # every argument checked before the first episode runs
+            validate_stack_name(req.stack)
+            validate(req)
+        for req in requests:
+            run_evaluate(req, progress=not args.no_progress)
+            folders.append(req.out)
+    if not folders:
+        raise ValueError("compare needs result folders or --stacks")
+    comp = run_compare(folders, args.out)
     print(markdown(comp))
     print(f"comparison: {args.out / 'comparison.html'}")
     return 0
@@ -231,7 +299,7 @@ def _scenarios(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "ablation": _ablation, "train": _train, "open-loop": _open_loop, "scenarios": _scenarios}
+    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "ablation": _ablation, "train": _train, "open-loop": _open_loop, "train-planner": _train_planner, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)
     except (ValueError, FileNotFoundError, KeyError) as exc:

@@ -88,6 +88,23 @@ def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int 
     return tuple(obstacles)
 
 
+def pose_history(obs: Observation, feedback: bool, min_history: int = 3) -> list[tuple[float, float, float]]:
+    """The ego pose history (x, y, heading), oldest first, the current pose last: the executed
+    poses (feedback) or a straight-ahead history at the current pose (feedback off: fixed
+    partition -- collinear poses leave the sizes unchanged, the forward vector hits the front
+    camera). Padded to min_history at an episode start by extrapolating along the heading."""
+    hist = [(p.x, p.y, p.heading) for p in obs.ego_history]
+    step = max(obs.ego.speed, 1.0) * obs.dt_s
+    if not feedback:
+        x, y, h = hist[-1]
+        hist = [(x - k * step * np.cos(h), y - k * step * np.sin(h), h) for k in range(len(hist) - 1, -1, -1)]
+    while len(hist) < min_history:
+        # At an episode start there is no past yet: extrapolate backwards along the heading.
+        x, y, h = hist[0]
+        hist.insert(0, (x - step * np.cos(h), y - step * np.sin(h), h))
+    return hist
+
+
 class FullStackAgent(PlannerAgent):
     """Implements sims.runner.Agent: non-privileged, needs the camera frames; obstacles come
     from perception + tracking instead of ground truth."""
@@ -110,18 +127,7 @@ class FullStackAgent(PlannerAgent):
         self.tracker_state = TrackerState()
 
     def _pose_history(self, obs: Observation) -> list[tuple[float, float, float]]:
-        hist = [(p.x, p.y, p.heading) for p in obs.ego_history]
-        step = max(obs.ego.speed, 1.0) * obs.dt_s
-        if not self.feedback.feedback:
-            # Fixed partition: a straight-ahead history at the current pose (collinear poses
-            # leave the sizes unchanged; the forward vector hits the front camera).
-            x, y, h = hist[-1]
-            hist = [(x - k * step * np.cos(h), y - k * step * np.sin(h), h) for k in range(len(hist) - 1, -1, -1)]
-        while len(hist) < self.feedback.min_history:
-            # At an episode start there is no past yet: extrapolate backwards along the heading.
-            x, y, h = hist[0]
-            hist.insert(0, (x - step * np.cos(h), y - step * np.sin(h), h))
-        return hist
+        return pose_history(obs, self.feedback.feedback, self.feedback.min_history)
 
     def obstacles(self, obs: Observation, latency: dict[str, float], events: list[str]):
         t0 = time.perf_counter()
@@ -146,3 +152,19 @@ class FullStackAgent(PlannerAgent):
         obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability)
         latency["tracker"] = 1e3 * (time.perf_counter() - t1)
         return obstacles
+
+
+class LearnedStackAgent(FullStackAgent):
+    """The `learned` stack: the same perception and tracker as `full`, but the learned planner
+    plans from the perception's scene features (PlanningInput.features); the tracks serve its
+    collision-aware rescoring. No ground truth at run time."""
+
+    def scene_features(self, obs: Observation):
+        feats = self.perception.last_scene_features
+        if feats is None:
+            return None  # perception skipped this frame: the planner falls back
+        # The executed poses t-2, t-1, t (odometry), relative to the current position; the
+        # feedback switch changes what the perception sees, never the planner's ego status.
+        poses = np.array(pose_history(obs, True, 3)[-3:], dtype=float)
+        poses[:, :2] -= poses[-1, :2]
+        return {**feats, "ego_poses": poses}

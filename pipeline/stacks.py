@@ -6,6 +6,7 @@ their name (`mpc-gt`) or are documented baselines (`idm`: a privileged rule-base
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import time
 from dataclasses import dataclass, field
@@ -74,6 +75,29 @@ class PerceptionStackConfig:
 
 
 @dataclass(frozen=True)
+class LearnedStackConfig:
+    """The learned planner in the `learned` stack: checkpoint (from egoflow train-planner; it must
+    have been trained on perception.checkpoint's features), and the run-time rescoring options
+    that replace the checkpoint's: rescoring against the tracks' forecasts, its margin [m] and
+    penalty (mode logit per unit of forecast probability)."""
+
+    checkpoint: str = "checkpoints/learned/flowad/planner.pt"
+    rescoring: bool = True
+    collision_margin_m: float = 0.3
+    collision_penalty: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.collision_margin_m < 0 or self.collision_penalty < 0:
+            raise ValueError("learned.collision_margin_m and learned.collision_penalty must be >= 0")
+
+    def checkpoint_path(self):
+        from pathlib import Path
+
+        path = Path(self.checkpoint)
+        return path if path.is_absolute() else REPO_ROOT / path
+
+
+@dataclass(frozen=True)
 class StackConfig:
     """The whole stack's configuration (configs/stack/default.toml).
 
@@ -91,6 +115,7 @@ class StackConfig:
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     perception: PerceptionStackConfig = field(default_factory=PerceptionStackConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    learned: LearnedStackConfig = field(default_factory=LearnedStackConfig)
 
 
 def planned_path(traj: Trajectory) -> PlannedPath:
@@ -128,12 +153,19 @@ class PlannerAgent:
         with perception + tracking (and records their latency and faults)."""
         return ground_truth_obstacles(obs, self.config.run.obstacle_range_m, self.config.run.forecast_horizon_s)
 
+    def scene_features(self, obs: Observation):
+        """PlanningInput.features for learned planners; None here (no perception)."""
+        return None
+
     def act(self, obs: Observation) -> AgentOutput:
         run = self.config.run
         latency: dict[str, float] = {}
         upstream_events: list[str] = []
         obstacles = self.obstacles(obs, latency, upstream_events)
         pin = planning_input(obs, obstacles, self._last_control, run.path_ahead_m, run.path_behind_m)
+        features = self.scene_features(obs)
+        if features is not None:
+            pin = dataclasses.replace(pin, features=features)
         t1 = time.perf_counter()
         result = self.planner.plan(pin)
         t2 = time.perf_counter()
@@ -172,30 +204,51 @@ def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: floa
     return result.trajectory, (f"smoothing:{sm.status.value}",)
 
 
-STACK_NAMES = ("idm", "mpc-gt", "full")
+STACK_NAMES = ("idm", "mpc-gt", "full", "learned")
 
 
 class UnknownStackError(ValueError):
     pass
 
 
-def build_full_stack(config: StackConfig, name: str = "full"):
-    """Learned perception (shipped checkpoint) + tracker + MPC + smoothing: no ground truth."""
+def _perception(config: StackConfig):
     import torch
 
     from perception.inference import FlowADPerception
     from perception.model import load_checkpoint
-    from pipeline.full_stack import FeedbackConfig, FullStackAgent
-    from planner.mpc import MpcPlanner
 
     path = config.perception.checkpoint_path()
     if not path.is_file():
         raise ValueError(f"perception.checkpoint: no such file {path} (train one with egoflow train, or use a shipped one)")
     torch.set_num_threads(config.perception.threads)
     model, _ = load_checkpoint(path)
-    perception = FlowADPerception(model, score_threshold=config.perception.score_threshold)
+    return FlowADPerception(model, score_threshold=config.perception.score_threshold)
+
+
+def build_full_stack(config: StackConfig, name: str = "full"):
+    """Learned perception (shipped checkpoint) + tracker + MPC + smoothing: no ground truth."""
+    from pipeline.full_stack import FeedbackConfig, FullStackAgent
+    from planner.mpc import MpcPlanner
+
+    perception = _perception(config)
     smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
     return FullStackAgent(name, perception, MpcPlanner(config.mpc, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
+
+
+def build_learned_stack(config: StackConfig, name: str = "learned"):
+    """Learned perception + tracker (for rescoring) + learned planner + smoothing + controller."""
+    from pipeline.full_stack import FeedbackConfig, LearnedStackAgent
+    from planner.learned import LearnedPlanner, file_sha256, load_planner
+
+    lc = config.learned
+    head, blob = load_planner(lc.checkpoint_path())
+    head.config = dataclasses.replace(head.config, rescoring=lc.rescoring, collision_margin_m=lc.collision_margin_m,
+                                      collision_penalty=lc.collision_penalty)
+    if blob["perception_sha256"] != file_sha256(config.perception.checkpoint_path()):
+        raise ValueError(f"learned.checkpoint {lc.checkpoint} was trained on another perception model's features than perception.checkpoint {config.perception.checkpoint}")
+    perception = _perception(config)
+    smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
+    return LearnedStackAgent(name, perception, LearnedPlanner(head, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
 
 
 def full_stack_available(config: StackConfig) -> bool:
@@ -218,4 +271,6 @@ def build_stack(name: str, config: StackConfig):
         return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother)
     if name == "full":
         return build_full_stack(config)
+    if name == "learned":
+        return build_learned_stack(config)
     raise UnknownStackError(f"unknown stack '{name}' (known: {', '.join(STACK_NAMES)})")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -198,6 +198,10 @@ class PlanningInput:
     right_lane: LanePath | None = None
     command_feasible: bool = True
     dt_s: float = 0.1
+    # Scene features for learned planners (planner.learned.SCENE_KEYS: the perception model's
+    # region/flow/agent tokens and the executed ego poses), opaque to every other planner.
+    # The planner package never imports the perception: the stack hands them over.
+    features: Any = None
 
 
 @dataclass(frozen=True)

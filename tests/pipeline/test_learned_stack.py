@@ -1,0 +1,87 @@
+"""The learned planner end to end: training on a small dataset with a shipped perception
+checkpoint, open-loop planning metrics, the checkpoint pairing check, and a closed-loop run of
+the `learned` stack with the shipped planner."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from pipeline.stacks import REPO_ROOT
+
+FLOWAD = REPO_ROOT / "checkpoints" / "flowad" / "model.pt"
+BASELINE = REPO_ROOT / "checkpoints" / "baseline" / "model.pt"
+LEARNED = REPO_ROOT / "checkpoints" / "learned" / "flowad" / "planner.pt"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from perception.dataset import write_synthetic_dataset
+    from pipeline.learned_training import train_planner
+    from planner.learned import LearnedConfigFile, LearnedTrainConfig
+
+    root = tmp_path_factory.mktemp("learned")
+    data = write_synthetic_dataset(root / "data", episodes=2, frames=40, chunk_frames=20)
+    config = LearnedConfigFile(train=LearnedTrainConfig(steps=30, batch_size=8))
+    manifest = train_planner(FLOWAD, data, root / "run", config, seed=0, threads=1, progress=False)
+    return root, data, manifest
+
+
+def test_train_planner_writes_checkpoint_manifest_and_metrics(trained):
+    root, _, manifest = trained
+    run = root / "run"
+    for name in ("planner.pt", "manifest.json", "metrics.json", "losses.csv", "losses.png"):
+        assert (run / name).is_file(), name
+    planning = json.loads((run / "metrics.json").read_text())["planning"]
+    for k in ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "FCP_0.25", "FCP_0.5", "FCP_0.75", "FCP_avg"):
+        assert k in planning
+    assert planning["frames"] > 0
+    assert manifest["has_flow"] is True
+    assert manifest["train_episodes"] != manifest["val_episodes"]
+
+
+def test_open_loop_planning_reproduces_training_metrics(trained):
+    from pipeline.learned_training import open_loop_planning
+
+    root, data, manifest = trained
+    again = open_loop_planning(FLOWAD, root / "run" / "planner.pt", data, threads=1, progress=False)
+    assert again["L2_3s"] == pytest.approx(manifest["metrics"]["planning"]["L2_3s"], rel=1e-4)
+
+
+def test_planner_on_other_perception_features_is_refused(trained):
+    from pipeline.learned_training import open_loop_planning
+
+    root, data, _ = trained
+    with pytest.raises(ValueError, match="other perception features"):
+        open_loop_planning(BASELINE, root / "run" / "planner.pt", data, threads=1, progress=False)
+
+
+def test_cli_train_planner_bad_arguments(tmp_path, capsys):
+    from pipeline.cli import main
+
+    assert main(["train-planner", "--perception", str(tmp_path / "none.pt"), "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "manifest.json" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not LEARNED.is_file(), reason="no shipped learned planner")
+def test_learned_stack_drives_a_short_episode(tmp_path):
+    from pipeline.evaluate import EvaluateRequest, run_evaluate
+
+    summary = run_evaluate(EvaluateRequest("learned", ("highway",), 1, 0, tmp_path, max_steps=12), progress=False)
+    assert summary["stack"] == "learned"
+    rows = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert rows[0]["steps"] == 12
+    assert summary["latency_ms"]["perception"]["median"] > 0
+    assert summary["latency_ms"]["planner"]["median"] > 0
+
+
+@pytest.mark.skipif(not LEARNED.is_file(), reason="no shipped learned planner")
+def test_learned_stack_refuses_a_mismatched_perception():
+    from pipeline.stacks import PerceptionStackConfig, StackConfig, build_stack
+
+    config = StackConfig(perception=PerceptionStackConfig(checkpoint=str(BASELINE)))
+    with pytest.raises(ValueError, match="another perception model"):
+        build_stack("learned", config)
+    assert dataclasses.is_dataclass(config.learned)
