@@ -213,6 +213,12 @@ def _open_loop(args) -> int:
 
     if not args.checkpoint.is_file():
         raise ValueError(f"--checkpoint {args.checkpoint}: no such file")
+    if args.planner is not None:
+        from planner.learned import file_sha256, load_planner
+
+        _, blob = load_planner(args.planner)  # names a missing or corrupt file before any work
+        if blob["perception_sha256"] != file_sha256(args.checkpoint):
+            raise ValueError(f"--planner {args.planner} was trained on other perception features than --checkpoint {args.checkpoint}")
     from pipeline.open_loop import tracking_metrics
     from pipeline.results import write_json
 

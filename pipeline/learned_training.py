@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from pipeline.open_loop import replay_frames
 from pipeline.planning_metrics import planning_metrics
 from planner.learned import (COMMANDS, EgoPlanningHead, LearnedConfigFile, LearnedPlannerConfig, collision_rescore, command_group,
                              ego_status_from_poses, file_sha256, load_planner, planning_loss, save_planner)
@@ -45,7 +46,7 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     motion mode (ego frame), det_score (F, M), det_size (F, M, 2) length, width.
     max_frames: at most this many frames per episode (smoke runs).
     """
-    from perception.dataset import load_chunk, read_manifest, split_episodes
+    from perception.dataset import read_manifest, split_episodes
     from perception.heads import decode_boxes
     from perception.inference import FlowADPerception
     from perception.model import load_checkpoint
@@ -65,38 +66,29 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     bar = tqdm(total=total, desc=f"scene features ({split})", unit="frame", disable=not progress)
     for e_idx, ep in enumerate(episodes):
         perception.reset()
-        history: list[np.ndarray] = []
-        k_ep = 0
-        for chunk_path in ep.chunks:
-            chunk = load_chunk(chunk_path)
-            for k in range(chunk["images"].shape[0]):
-                if max_frames is not None and k_ep >= max_frames:
-                    break
-                history.append(chunk["ego_pose"][k][:3].astype(np.float64))
-                poses = ([history[0]] * 3 + history)[-3:]
-                out = perception.forward_frame(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses,
-                                               float(chunk["timestamp"][k]))
-                p = out["planning"]
-                for name in FEATURE_KEYS:
-                    if p[name] is not None:
-                        parts.setdefault(name, []).append(p[name].float())
-                boxes = decode_boxes(out["boxes"][-1])  # (1, M, 9) metric
-                best = out["mode_logits"].argmax(-1)  # (1, M)
-                motion = torch.gather(out["motion"], 2, best[..., None, None, None].expand(-1, -1, 1, S, 2))[:, :, 0]
-                parts.setdefault("det_xy", []).append(motion + boxes[..., None, :2])
-                parts.setdefault("det_score", []).append(torch.sigmoid(out["logits"][-1]))
-                parts.setdefault("det_size", []).append(boxes[..., 3:5])
-                rel = np.stack(poses)
-                rel[:, :2] -= rel[-1, :2]
-                parts.setdefault("ego_poses", []).append(torch.from_numpy(rel).float()[None])
-                parts.setdefault("valid", []).append(torch.tensor([k_ep >= 2 and k_ep + S < ep.frames]))
-                parts.setdefault("episode", []).append(torch.tensor([e_idx]))
-                parts.setdefault("frame", []).append(torch.tensor([k_ep]))
-                parts.setdefault("command", []).append(torch.tensor([int(chunk["command"][k])]))
-                for name in ("ego_future", "boxes", "box_mask", "agent_future", "agent_future_mask"):
-                    parts.setdefault(name, []).append(torch.from_numpy(np.asarray(chunk[name][k]))[None])
-                k_ep += 1
-                bar.update(1)
+        for k_ep, chunk, k, poses in replay_frames(ep, max_frames):
+            out = perception.forward_frame(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses,
+                                           float(chunk["timestamp"][k]))
+            p = out["planning"]
+            for name in FEATURE_KEYS:
+                if p[name] is not None:
+                    parts.setdefault(name, []).append(p[name].float())
+            boxes = decode_boxes(out["boxes"][-1])  # (1, M, 9) metric
+            best = out["mode_logits"].argmax(-1)  # (1, M)
+            motion = torch.gather(out["motion"], 2, best[..., None, None, None].expand(-1, -1, 1, S, 2))[:, :, 0]
+            parts.setdefault("det_xy", []).append(motion + boxes[..., None, :2])
+            parts.setdefault("det_score", []).append(torch.sigmoid(out["logits"][-1]))
+            parts.setdefault("det_size", []).append(boxes[..., 3:5])
+            rel = np.stack(poses)
+            rel[:, :2] -= rel[-1, :2]
+            parts.setdefault("ego_poses", []).append(torch.from_numpy(rel).float()[None])
+            parts.setdefault("valid", []).append(torch.tensor([k_ep >= 2 and k_ep + S < ep.frames]))
+            parts.setdefault("episode", []).append(torch.tensor([e_idx]))
+            parts.setdefault("frame", []).append(torch.tensor([k_ep]))
+            parts.setdefault("command", []).append(torch.tensor([int(chunk["command"][k])]))
+            for name in ("ego_future", "boxes", "box_mask", "agent_future", "agent_future_mask"):
+                parts.setdefault(name, []).append(torch.from_numpy(np.asarray(chunk[name][k]))[None])
+            bar.update(1)
     bar.close()
     cache = {k: torch.cat(v) for k, v in parts.items()}
     for name in ("ego_future", "agent_future"):

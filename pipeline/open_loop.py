@@ -22,13 +22,30 @@ class _Pose:
         self.x, self.y, self.heading = float(x), float(y), float(heading)
 
 
+def replay_frames(episode, max_frames: int | None = None):
+    """Yield (frame index in the episode, chunk arrays, row in the chunk, executed poses) for
+    each recorded frame in order; poses: the last three (x, y, heading), the current one last,
+    padded at the episode start by repeating the first (as the training clips are)."""
+    from perception.dataset import load_chunk
+
+    history: list[tuple[float, float, float]] = []
+    for chunk_path in episode.chunks:
+        chunk = load_chunk(chunk_path)
+        for k in range(chunk["images"].shape[0]):
+            if max_frames is not None and len(history) >= max_frames:
+                return
+            x, y, h = (float(v) for v in chunk["ego_pose"][k][:3])
+            history.append((x, y, h))
+            yield len(history) - 1, chunk, k, ([history[0]] * 3 + history)[-3:]
+
+
 def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threads: int = 1, progress: bool = True,
                      max_frames_per_episode: int | None = None, tracker_config: TrackerConfig | None = None,
                      score_threshold: float = 0.3) -> dict:
     """AMOTA/AMOTP/MOTA/IDS of the stack's perception (score_threshold as in the full stack) + tracker."""
     import torch
 
-    from perception.dataset import load_chunk, read_manifest, split_episodes
+    from perception.dataset import read_manifest, split_episodes
     from perception.inference import FlowADPerception
     from perception.model import load_checkpoint
     from pipeline.full_stack import detections_to_world
@@ -47,40 +64,29 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
         offset = 1_000_000 * n_ep  # ids restart every episode: keep them apart
         perception.reset()
         state = TrackerState()
-        history: list[tuple[float, float, float]] = []
-        seen = 0
-        for chunk_path in ep.chunks:
-            chunk = load_chunk(chunk_path)
-            for k in range(chunk["images"].shape[0]):
-                if max_frames_per_episode is not None and seen >= max_frames_per_episode:
-                    break
-                seen += 1
-                x, y, h, _ = chunk["ego_pose"][k]
-                history.append((x, y, h))
-                poses = list(history[-8:])
-                while len(poses) < 3:
-                    poses.insert(0, poses[0])
-                dets = perception.step(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses, float(chunk["timestamp"][k]))
-                ego = _Pose(x, y, h)
-                state, _ = tracker.step(state, detections_to_world(dets, ego), 0.1)
-                tracks = Tracker.reported(state)
-                # Ground truth in the ego frame -> world, within range.
-                mask = chunk["box_mask"][k]
-                boxes = chunk["boxes"][k][mask]
-                near = np.hypot(boxes[:, 0], boxes[:, 1]) <= RANGE_M
-                boxes = boxes[near]
-                c, s = np.cos(h), np.sin(h)
-                gt_xy = np.stack([x + c * boxes[:, 0] - s * boxes[:, 1], y + s * boxes[:, 0] + c * boxes[:, 1]], axis=1) if len(boxes) else np.zeros((0, 2))
-                hyp = [t for t in tracks if np.hypot(t.position[0] - x, t.position[1] - y) <= RANGE_M]
-                frames_scored.append(
-                    FrameObjects(
-                        gt_ids=boxes[:, 9].astype(int) + offset if len(boxes) else np.zeros(0, dtype=int),
-                        gt_xy=gt_xy,
-                        hyp_ids=np.array([t.track_id + offset for t in hyp], dtype=int),
-                        hyp_xy=np.array([t.position for t in hyp]).reshape(-1, 2),
-                        hyp_scores=np.array([t.score for t in hyp], dtype=float),
-                    )
+        for _, chunk, k, poses in replay_frames(ep, max_frames_per_episode):
+            x, y, h = poses[-1]
+            dets = perception.step(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses, float(chunk["timestamp"][k]))
+            ego = _Pose(x, y, h)
+            state, _ = tracker.step(state, detections_to_world(dets, ego), 0.1)
+            tracks = Tracker.reported(state)
+            # Ground truth in the ego frame -> world, within range.
+            mask = chunk["box_mask"][k]
+            boxes = chunk["boxes"][k][mask]
+            near = np.hypot(boxes[:, 0], boxes[:, 1]) <= RANGE_M
+            boxes = boxes[near]
+            c, s = np.cos(h), np.sin(h)
+            gt_xy = np.stack([x + c * boxes[:, 0] - s * boxes[:, 1], y + s * boxes[:, 0] + c * boxes[:, 1]], axis=1) if len(boxes) else np.zeros((0, 2))
+            hyp = [t for t in tracks if np.hypot(t.position[0] - x, t.position[1] - y) <= RANGE_M]
+            frames_scored.append(
+                FrameObjects(
+                    gt_ids=boxes[:, 9].astype(int) + offset if len(boxes) else np.zeros(0, dtype=int),
+                    gt_xy=gt_xy,
+                    hyp_ids=np.array([t.track_id + offset for t in hyp], dtype=int),
+                    hyp_xy=np.array([t.position for t in hyp]).reshape(-1, 2),
+                    hyp_scores=np.array([t.score for t in hyp], dtype=float),
                 )
-                bar.update(1)
+            )
+            bar.update(1)
     bar.close()
     return amota(frames_scored)

@@ -85,3 +85,27 @@ def test_learned_stack_refuses_a_mismatched_perception():
     with pytest.raises(ValueError, match="another perception model"):
         build_stack("learned", config)
     assert dataclasses.is_dataclass(config.learned)
+
+
+def test_cli_open_loop_names_a_bad_planner_checkpoint(tmp_path, capsys):
+    from pipeline.cli import main
+
+    bad = tmp_path / "planner.pt"
+    bad.write_bytes(b"garbage")
+    assert main(["open-loop", "--checkpoint", str(FLOWAD), "--planner", str(bad), "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "planner.pt" in capsys.readouterr().err
+    assert main(["open-loop", "--checkpoint", str(FLOWAD), "--planner", str(tmp_path / "none.pt"), "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_cli_open_loop_writes_every_part_of_metrics_json(trained, capsys):
+    from pipeline.cli import main
+
+    root, data, manifest = trained
+    out = root / "open_loop"
+    assert main(["open-loop", "--checkpoint", str(FLOWAD), "--planner", str(root / "run" / "planner.pt"), "--data", str(data),
+                 "--out", str(out), "--threads", "1"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"detection", "motion", "tracking", "planning"} <= set(metrics)
+    assert {"AMOTA", "MOTA", "IDS"} <= set(metrics["tracking"])
+    assert metrics["planning"]["L2_3s"] == pytest.approx(manifest["metrics"]["planning"]["L2_3s"], rel=1e-4)
