@@ -221,12 +221,13 @@ def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[s
     for name in scenarios:
         subset = [e for e in episodes if e["scenario"] == name]
         per_scenario[name] = {"episodes": len(subset), **aggregate(subset, dt_s)}
-    never = [
-        {"scenario": e["scenario"], "seed": e["seed"], "command": c["command"], "step": c["step"], "reason": _never_reason(e, c)}
-        for e in episodes
-        for c in e["commands"]
-        if not c["complied"]["q1"]
-    ]
+    never = []
+    for e in episodes:
+        missed = [c for c in e["commands"] if not c["complied"]["q1"]]
+        trace = load_trace(out_dir, e) if missed else None
+        for c in missed:
+            never.append({"scenario": e["scenario"], "seed": e["seed"], "command": c["command"], "step": c["step"],
+                          "reason": _never_reason(e, c, trace)})
     return {
         "stack": stack,
         "scenarios": scenarios,
@@ -242,14 +243,43 @@ def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[s
     }
 
 
-def _never_reason(episode: dict, command: dict) -> str:
-    """Why a command was never complied with, as far as the record tells."""
+LATERAL_SIDE = {"change_left": -1, "turn_left": -1, "change_right": 1, "turn_right": 1, "take_exit": 1}
+
+
+def _never_reason(episode: dict, command: dict, trace: dict | None = None) -> str:
+    """Why a command was never complied with, as far as the record tells: a crash or the goal
+    cutting the clip short, or, from the trace, what the ego and the traffic did in the clip (a
+    car beside the ego on the commanded side, the ego standing still, how far the plan moved)."""
     end = command["step"] + command["clip_frames"]
     if episode["crashed"] and episode["crash_step"] is not None and episode["crash_step"] <= end:
         return "episode ended in a crash before the plan complied"
     if episode["steps"] <= end and episode["end_reason"] == "goal":
         return "goal reached before the plan showed the manoeuvre"
-    deferred = sum(v for k, v in episode["events"].items() if "deferred" in k)
-    if deferred:
-        return "lane change deferred (no safe gap) for the whole clip"
-    return f"plan did not show the manoeuvre within the {command['clip_frames']}-frame clip"
+    generic = f"plan did not show the manoeuvre within the {command['clip_frames']}-frame clip"
+    if trace is None or "plans" not in trace:
+        return generic
+    lo, hi = command["step"], min(end, trace["ego"].shape[0])
+    if hi <= lo:
+        return generic
+    ego, plans, others = trace["ego"][lo:hi], trace["plans"][lo:hi], trace["others"][lo:hi]
+    side = LATERAL_SIDE.get(command["command"], 0)
+    c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
+    # The plan's 3 s point in each frame's ego frame (+y = right).
+    d = plans[:, -1] - ego[:, :2]
+    lateral = -s * d[:, 0] + c * d[:, 1]
+    parts = []
+    if side:
+        toward = np.nanmax(side * lateral) if np.isfinite(lateral).any() else float("nan")
+        parts.append(f"the plan moved at most {toward:.1f} m toward the commanded side at 3 s (2.0 m needed)")
+        rel = others[..., 1:3] - ego[:, None, :2]
+        lon = c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1]
+        lat = -s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]
+        beside = np.nan_to_num((np.abs(lon) < 15.0) & (side * lat > 2.0) & (side * lat < 6.0), nan=False).any(axis=1)
+        if beside.mean() >= 0.3:
+            parts.insert(0, f"a car beside the ego on the commanded side (within 15 m) in {100 * beside.mean():.0f}% of the clip")
+    else:
+        parts.append(f"the plan's 3 s point stayed up to {np.nanmax(np.abs(lateral)):.1f} m off the lane (< 2.0 m needed)")
+    stopped = float(np.mean(ego[:, 3] < 1.0))
+    if stopped >= 0.3:
+        parts.insert(0, f"the ego stood still (< 1 m/s) in {100 * stopped:.0f}% of the clip (yielding or queueing)")
+    return "; ".join(parts) if parts else generic
