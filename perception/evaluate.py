@@ -15,14 +15,17 @@ import torch
 from tqdm import tqdm
 
 from perception.dataset import ClipDataset, read_manifest, split_episodes
-from perception.inference import FlowADPerception
+from perception.inference import FlowADPerception, fixed_partition_history
 from perception.metrics import FrameDetections, detection_metrics, motion_metrics
 from perception.model import FlowADModel, load_checkpoint
 
 
 def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float = 0.0,
-                        max_frames_per_episode: int | None = None, progress: bool = True) -> list[FrameDetections]:
-    """Predictions and ground truth for every frame of the episodes (in order, history cached)."""
+                        max_frames_per_episode: int | None = None, progress: bool = True,
+                        feedback: bool = True) -> list[FrameDetections]:
+    """Predictions and ground truth for every frame of the episodes (in order, history cached).
+    feedback=False feeds a straight-ahead history instead of the executed poses (a fixed
+    partition start and sizes: the feedback ablation, as `perception.feedback = false` runs it)."""
     perc = FlowADPerception(model, score_threshold=score_threshold)
     ds = ClipDataset(episodes, 1)
     frames: list[FrameDetections] = []
@@ -36,6 +39,9 @@ def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float 
             a = ds.frame_arrays(ei, f)
             poses.append(np.asarray(a["ego_pose"], dtype=np.float64)[:3])
             hist = [poses[0]] * max(0, 3 - len(poses)) + poses[-3:]
+            if not feedback:
+                step = max(float(np.hypot(*(hist[-1][:2] - hist[-2][:2]))), 0.1)
+                hist = fixed_partition_history(tuple(hist[-1]), step, 3)
             det = perc.step(a["images"], a["intrinsics"], a["extrinsics"], hist, float(a["timestamp"]))
             mask = a["box_mask"].astype(bool)
             frames.append(FrameDetections(
@@ -50,7 +56,7 @@ def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float 
 
 def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", seed: int = 0,
              max_range_m: float = 50.0, score_threshold: float = 0.0, max_frames_per_episode: int | None = None,
-             progress: bool = True, split_seed: int | None = None) -> dict[str, Any]:
+             progress: bool = True, split_seed: int | None = None, feedback: bool = True) -> dict[str, Any]:
     """{"detection": {mAP, NDS, mATE, mASE, mAOE, mAVE, ...}, "motion": {minADE, minFDE, MR, ...}, "eval": {...}}.
 
     split: "val" (the episodes `train` held out: the model's train.split_seed, unless split_seed is
@@ -66,12 +72,12 @@ def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", se
         raise ValueError(f"{data_dir}: no episodes in split {split!r}")
     torch.manual_seed(seed)
     frames = collect_predictions(model, episodes, score_threshold=score_threshold,
-                                 max_frames_per_episode=max_frames_per_episode, progress=progress)
+                                 max_frames_per_episode=max_frames_per_episode, progress=progress, feedback=feedback)
     det = detection_metrics(frames, max_range_m)
     mot = motion_metrics(frames, max_range_m)
     return {"detection": det, "motion": mot,
             "eval": {"split": split, "episodes": [e.name for e in episodes], "frames": len(frames),
-                     "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed}}
+                     "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed, "feedback": feedback}}
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, out_dir: str | Path | None = None, *,

@@ -168,6 +168,14 @@ class FlowADPerception:
                           probs[keep].numpy().astype(np.float32), ts)
 
 
+def fixed_partition_history(pose: tuple[float, float, float], step_m: float, n: int) -> list[tuple[float, float, float]]:
+    """The pose history the perception sees with ego-motion feedback off: n poses on a straight
+    line behind the current pose (x, y, heading), step_m apart, oldest first. Collinear poses leave
+    the unit sizes unchanged and the forward vector hits the front camera: a fixed partition."""
+    x, y, h = pose
+    return [(x - k * step_m * np.cos(h), y - k * step_m * np.sin(h), h) for k in range(n - 1, -1, -1)]
+
+
 def _shift(frame: FrameState, origin: np.ndarray, ts: float) -> FrameState:
     """Express a cached frame's pose relative to the current position and its time relative to now
     (the model only uses differences; this keeps float32 exact far from the world origin)."""

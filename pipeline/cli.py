@@ -74,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     ol.add_argument("--seed", type=int, default=0, help="the training seed (selects its held-out episodes)")
     ol.add_argument("--threads", type=int, default=2)
 
+    ol.add_argument("--no-feedback", action="store_true", help="fixed partition (straight-ahead pose history): the feedback ablation")
     ol.add_argument("--planner", type=Path, default=None, help="learned planner checkpoint (egoflow train-planner): adds the planning metrics")
 
     tp = sub.add_parser("train-planner", help="train the learned planner by imitation on a dataset, on a perception checkpoint's features")
@@ -222,8 +223,9 @@ def _open_loop(args) -> int:
     from pipeline.open_loop import tracking_metrics
     from pipeline.results import write_json
 
-    result = evaluate_checkpoint(args.checkpoint, args.data, args.out, threads=args.threads, split=args.split, seed=args.seed)
-    result["tracking"] = tracking_metrics(args.checkpoint, args.data, split=args.split, threads=args.threads)
+    result = evaluate_checkpoint(args.checkpoint, args.data, args.out, threads=args.threads, split=args.split, seed=args.seed,
+                                 feedback=not args.no_feedback)
+    result["tracking"] = tracking_metrics(args.checkpoint, args.data, split=args.split, threads=args.threads, feedback=not args.no_feedback)
     path = args.out / "metrics.json"
     merged = json.loads(path.read_text()) if path.is_file() else {}
     merged["tracking"] = result["tracking"]

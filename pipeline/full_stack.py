@@ -96,8 +96,9 @@ def pose_history(obs: Observation, feedback: bool, min_history: int = 3) -> list
     hist = [(p.x, p.y, p.heading) for p in obs.ego_history]
     step = max(obs.ego.speed, 1.0) * obs.dt_s
     if not feedback:
-        x, y, h = hist[-1]
-        hist = [(x - k * step * np.cos(h), y - k * step * np.sin(h), h) for k in range(len(hist) - 1, -1, -1)]
+        from perception.inference import fixed_partition_history
+
+        hist = fixed_partition_history(hist[-1], step, len(hist))
     while len(hist) < min_history:
         # At an episode start there is no past yet: extrapolate backwards along the heading.
         x, y, h = hist[0]

@@ -41,12 +41,12 @@ def replay_frames(episode, max_frames: int | None = None):
 
 def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threads: int = 1, progress: bool = True,
                      max_frames_per_episode: int | None = None, tracker_config: TrackerConfig | None = None,
-                     score_threshold: float = 0.3) -> dict:
+                     score_threshold: float = 0.3, feedback: bool = True) -> dict:
     """AMOTA/AMOTP/MOTA/IDS of the stack's perception (score_threshold as in the full stack) + tracker."""
     import torch
 
     from perception.dataset import read_manifest, split_episodes
-    from perception.inference import FlowADPerception
+    from perception.inference import FlowADPerception, fixed_partition_history
     from perception.model import load_checkpoint
     from pipeline.full_stack import detections_to_world
 
@@ -66,6 +66,8 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
         state = TrackerState()
         for _, chunk, k, poses in replay_frames(ep, max_frames_per_episode):
             x, y, h = poses[-1]
+            if not feedback:  # the feedback ablation: a fixed partition (see perception.evaluate)
+                poses = fixed_partition_history(poses[-1], max(float(np.hypot(x - poses[-2][0], y - poses[-2][1])), 0.1), 3)
             dets = perception.step(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses, float(chunk["timestamp"][k]))
             ego = _Pose(x, y, h)
             state, _ = tracker.step(state, detections_to_world(dets, ego), 0.1)
