@@ -240,15 +240,20 @@ def write_synthetic_dataset(out_dir: str | Path, *, episodes: int = 2, frames: i
             ef[:, 0] = c * r[:, 0] + s * r[:, 1]
             ef[:, 1] = -s * r[:, 0] + c * r[:, 1]
             ef[:, 2] = ego_h[f + 1:f + 31] - ego_h[f]
+            # The lane ahead (what `collect` records as route_ahead): the ego's own arc, every 5 m.
+            arc = np.arange(16) * 5.0
+            route = np.stack([np.sin(yaw_rate / ego_v * arc) / (yaw_rate / ego_v), (1 - np.cos(yaw_rate / ego_v * arc)) / (yaw_rate / ego_v)], -1) \
+                if abs(yaw_rate) > 1e-9 else np.stack([arc, 0 * arc], -1)
             vals = {
                 "images": img, "intrinsics": intr.numpy(), "extrinsics": extr.numpy(),
                 "timestamp": np.float64(f * 0.1),
                 "ego_pose": np.array([ego_xy[f, 0] + 1000.0, ego_xy[f, 1], ego_h[f], ego_v]),
                 "ego_control": np.array([0.0, yaw_rate], np.float32), "boxes": boxes, "box_mask": mask,
                 "agent_future": fut, "agent_future_mask": fmask, "ego_future": ef, "command": np.int8(0),
+                "route_ahead": route.astype(np.float32),
             }
-            for k in CHUNK_KEYS:
-                rows[k].append(vals[k])
+            for k in vals:
+                rows.setdefault(k, []).append(vals[k])
         for ci, start in enumerate(range(0, total, chunk_frames)):
             rel_path = f"{name}/chunk_{ci:04d}.npz"
             np.savez(out / rel_path, **{k: np.stack(v[start:start + chunk_frames]) for k, v in rows.items()})

@@ -38,11 +38,24 @@ class CollectRequest:
     max_steps: int | None = None
 
 
+ROUTE_KEY = "route_ahead"
+
+
+def route_ahead(obs) -> "np.ndarray":
+    """The reference lane of the active command ahead of the ego, in the ego frame, as the
+    learned planner reads it at run time (planner.learned.route_points): (ROUTE_POINTS, 2)."""
+    from pipeline.convert import ego_state, lane_context
+    from planner.learned import route_points
+
+    reference = lane_context(obs, 120.0, 10.0)[0]  # as the stack samples it (run.path_ahead_m, path_behind_m)
+    return route_points(reference, ego_state(obs, 0.0, 0.0))
+
+
 def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None):
     expert = expert_stack_name()
     agent = build_stack(expert, config)
     rig = CameraRig(config.camera)
-    buffer = EpisodeBuffer()
+    buffer = EpisodeBuffer({ROUTE_KEY: route_ahead})
     record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=camera_sensor_fn(rig), hooks=(buffer,), max_steps=max_steps)
     extra = {"expert": expert, "end_reason": record.end_reason, "crashed": record.crashed}
     return scenario, seed, episode_arrays(buffer), extra

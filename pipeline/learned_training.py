@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from pipeline.collect import ROUTE_KEY
 from pipeline.open_loop import replay_frames
 from pipeline.planning_metrics import planning_metrics
 from planner.learned import (COMMANDS, EgoPlanningHead, LearnedConfigFile, LearnedPlannerConfig, collision_rescore, command_group,
@@ -88,12 +89,15 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
             parts.setdefault("command", []).append(torch.tensor([int(chunk["command"][k])]))
             for name in ("ego_future", "boxes", "box_mask", "agent_future", "agent_future_mask"):
                 parts.setdefault(name, []).append(torch.from_numpy(np.asarray(chunk[name][k]))[None])
+            if ROUTE_KEY in chunk:
+                parts.setdefault("route", []).append(torch.from_numpy(np.asarray(chunk[ROUTE_KEY][k], dtype=np.float32))[None])
             bar.update(1)
     bar.close()
     cache = {k: torch.cat(v) for k, v in parts.items()}
     for name in ("ego_future", "agent_future"):
         cache[name] = cache[name].float()
     cache.setdefault("region_flow", None)
+    cache.setdefault("route", None)
     cache["episode_names"] = [e.name for e in episodes]
     return cache
 
@@ -101,6 +105,8 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
 def _features(cache: dict[str, Any], idx: torch.Tensor) -> dict[str, torch.Tensor]:
     f = {k: cache[k][idx] for k in FEATURE_KEYS if cache.get(k) is not None}
     f["ego_poses"] = cache["ego_poses"][idx]
+    if cache.get("route") is not None:
+        f["route"] = cache["route"][idx]
     return f
 
 
@@ -192,6 +198,9 @@ def train_planner(perception_checkpoint: Path, data_dir: Path, out_dir: Path, co
     val_cache = cached_scene_features(perception_checkpoint, data_dir, "val", cache_dir, threads=threads, progress=progress, **opts)
     cache_s = time.perf_counter() - t0
     has_flow = train_cache.get("region_flow") is not None
+    if config.planner.use_route and train_cache.get("route") is None:
+        raise ValueError(f"{data_dir}: the dataset has no '{ROUTE_KEY}' arrays (recorded before routes were; re-run egoflow collect), "
+                         "or train with planner.use_route = false")
     C = train_cache["regions"].shape[-1]
     pc = config.planner
     if pc.embed_dim != C:

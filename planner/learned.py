@@ -38,6 +38,8 @@ from planner.config import from_dict
 from planner.types import CommandKind, EgoState, PlanningInput, PlanResult, PlanStats, PlanStatus, Trajectory, braking_trajectory
 
 SCENE_KEYS = ("regions", "region_flow", "agent_queries", "agent_boxes", "agent_logits", "ego_poses")
+ROUTE_POINTS = 16  # the command's reference lane ahead, every ROUTE_SPACING_M from the ego
+ROUTE_SPACING_M = 5.0
 COMMANDS = tuple(CommandKind)
 NUM_GROUPS = 3  # lateral side of the command: left, none, right
 EGO_STATUS_DIM = 4
@@ -53,7 +55,9 @@ class LearnedPlannerConfig:
     command group; num_steps at dt_s [s] (30 x 0.1 s = 3 s); num_layers / num_heads of the ego
     query's decoder; dropout: in its attention and MLPs (the logs are small); region_enhancement: concatenate region features with their flow units
     (needs a perception model with flow); use_agents: the query also attends to the detection
-    queries; rescoring: collision-aware rescoring of the modes against the obstacles' forecasts
+    queries; use_route: the query also reads the command's reference lane ahead (map + command,
+    as every planner gets them) and the modes start from driving along it at the current speed
+    (off: along the current heading); rescoring: collision-aware rescoring of the modes against the obstacles' forecasts
     at run time; collision_margin_m [m]: extra clearance in that check; collision_penalty: score
     (logit) subtracted from a colliding mode, scaled by the forecast's probability.
     """
@@ -67,6 +71,7 @@ class LearnedPlannerConfig:
     dropout: float = 0.1
     region_enhancement: bool = True
     use_agents: bool = True
+    use_route: bool = True
     rescoring: bool = True
     collision_margin_m: float = 0.3
     collision_penalty: float = 20.0
@@ -150,6 +155,31 @@ def ego_status_from_poses(poses: torch.Tensor, dt_s: float) -> torch.Tensor:
     return torch.stack([v_fwd / 10.0, v_lat / 10.0, yaw_rate / dt_s, accel / 5.0], dim=-1)
 
 
+def route_points(reference, ego: EgoState) -> np.ndarray:
+    """The reference lane (a planner.types.LanePath) ahead of the ego in the ego frame (x forward,
+    y right): ROUTE_POINTS points every ROUTE_SPACING_M of arc length from the ego's projection,
+    (ROUTE_POINTS, 2) [m]; beyond the lane's end the last point repeats."""
+    s0, _, _ = reference.project(np.array([ego.x, ego.y]))
+    pts, _ = reference.sample(s0 + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
+    c, s = np.cos(ego.heading), np.sin(ego.heading)
+    d = pts - np.array([ego.x, ego.y])
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=-1)
+
+
+def along_route(route: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+    """Points at arc lengths distance (B, S) [m] along polylines route (B, P, 2) starting at the
+    origin (the ego), linearly interpolated and extrapolated along the last segment: (B, S, 2)."""
+    pts = torch.cat([torch.zeros_like(route[:, :1]), route], dim=1)  # (B, P+1, 2)
+    seg = pts[:, 1:] - pts[:, :-1]
+    seg_len = torch.linalg.norm(seg, dim=-1).clamp_min(1e-3)  # (B, P)
+    cum = torch.cat([torch.zeros_like(seg_len[:, :1]), torch.cumsum(seg_len, dim=1)], dim=1)  # (B, P+1)
+    idx = (torch.searchsorted(cum.contiguous(), distance.contiguous(), right=True) - 1).clamp(0, seg.shape[1] - 1)
+    start = torch.gather(pts[:, :-1], 1, idx[..., None].expand(-1, -1, 2))
+    direction = torch.gather(seg / seg_len[..., None], 1, idx[..., None].expand(-1, -1, 2))
+    offset = distance - torch.gather(cum[:, :-1], 1, idx)
+    return start + direction * offset[..., None]
+
+
 class EgoDecoderLayer(nn.Module):
     """Pre-norm cross-attention of the ego query (B, 1, C) over scene tokens (B, S, C), then an MLP."""
 
@@ -180,6 +210,9 @@ class EgoPlanningHead(nn.Module):
         self.region_pos = nn.Parameter(torch.zeros(MAX_REGIONS, C))
         self.agent_pos = nn.Sequential(nn.Linear(11, C), nn.GELU(), nn.Linear(C, C)) if config.use_agents else None
         self.ego_mlp = nn.Sequential(nn.Linear(EGO_STATUS_DIM, C), nn.GELU(), nn.Linear(C, C))
+        # Route tokens: each reference-lane point (ego frame, / 20 m) with its index embedding.
+        self.route_mlp = nn.Sequential(nn.Linear(2, C), nn.GELU(), nn.Linear(C, C)) if config.use_route else None
+        self.route_pos = nn.Parameter(torch.zeros(ROUTE_POINTS, C)) if config.use_route else None
         self.command_embed = nn.Embedding(len(COMMANDS), C)
         self.query = nn.Parameter(torch.zeros(1, 1, C))
         self.layers = nn.ModuleList(EgoDecoderLayer(C, config.num_heads, config.dropout) for _ in range(config.num_layers))
@@ -211,6 +244,11 @@ class EgoPlanningHead(nn.Module):
             boxes = features["agent_boxes"]  # (B, M, 10)
             score = torch.sigmoid(features["agent_logits"])[..., None]  # (B, M, 1)
             tokens.append(features["agent_queries"] + self.agent_pos(torch.cat([boxes, score], dim=-1)))
+        if self.route_mlp is not None:
+            route = features.get("route")
+            if route is None:
+                raise ValueError("this planner reads the route ahead: features lack 'route'")
+            tokens.append(self.route_mlp(route / 20.0) + self.route_pos)
         tokens = torch.cat(tokens, dim=1)
         status = ego_status_from_poses(features["ego_poses"], cfg.dt_s)  # (B, 4)
         query = self.query.expand(B, -1, -1) + (self.ego_mlp(status) + self.command_embed(command))[:, None]
@@ -221,7 +259,12 @@ class EgoPlanningHead(nn.Module):
         steps = self.traj_head(q).reshape(B, G, K, S, 2)
         t = cfg.dt_s * torch.arange(1, S + 1, dtype=q.dtype)
         speed = 10.0 * status[:, 0].clamp_min(0.0)  # m/s
-        base = torch.stack([speed[:, None] * t, torch.zeros_like(speed[:, None] * t)], dim=-1)  # (B, S, 2)
+        if self.route_mlp is not None:
+            # Keep the speed, follow the lane: from the ego straight to the point 10 m ahead, then along
+            # it (a lane change then starts as a gentle diagonal, not a sideways jump to the lane).
+            base = along_route(features["route"][:, 2:], speed[:, None] * t)
+        else:
+            base = torch.stack([speed[:, None] * t, torch.zeros_like(speed[:, None] * t)], dim=-1)  # (B, S, 2)
         traj = base[:, None, None] + torch.cumsum(steps, dim=3)
         return traj, self.score_head(q).reshape(B, G, K)
 
@@ -323,7 +366,7 @@ def load_planner(path: str | Path, config: LearnedPlannerConfig | None = None) -
         raise LearnedPlannerError(f"{path} is not a learned planner checkpoint (no 'format': egoflow-learned-planner-1)")
     stored = from_dict(LearnedPlannerConfig, blob["config"])
     if config is not None:
-        arch = ("embed_dim", "num_modes", "num_steps", "dt_s", "num_layers", "num_heads", "dropout", "region_enhancement", "use_agents")
+        arch = ("embed_dim", "num_modes", "num_steps", "dt_s", "num_layers", "num_heads", "dropout", "region_enhancement", "use_agents", "use_route")
         diff = [k for k in arch if getattr(config, k) != getattr(stored, k)]
         if diff:
             raise LearnedPlannerError(f"{path}: config differs from the checkpoint's in {', '.join(diff)}")
@@ -394,9 +437,11 @@ class LearnedPlanner:
                 with torch.no_grad():
                     feats = {k: torch.as_tensor(inp.features[k]).float() for k in SCENE_KEYS if k != "ego_poses" and inp.features.get(k) is not None}
                     feats["ego_poses"] = torch.as_tensor(inp.features["ego_poses"]).float()[None]
+                    if cfg.use_route:
+                        feats["route"] = torch.from_numpy(route_points(inp.reference, inp.ego)).float()[None]
                     cmd = torch.tensor([COMMANDS.index(CommandKind(inp.command))])
                     traj, scores = self.head(feats, cmd)
-            except (ValueError, RuntimeError, KeyError) as exc:
+            except (ValueError, RuntimeError, KeyError, IndexError) as exc:
                 reason = f"scene features do not fit the planner: {str(exc).splitlines()[0][:100]}"
         if reason is not None:
             return self._fallback(inp, reason, t0)

@@ -51,12 +51,17 @@ def camera_sensor_fn(rig: CameraRig):
 
 
 class EpisodeBuffer:
-    """A runner hook collecting what the recorder stores, frame by frame."""
+    """A runner hook collecting what the recorder stores, frame by frame.
 
-    def __init__(self) -> None:
+    extras: name -> function(observation) -> array, extra per-frame arrays of fixed shape (e.g.
+    the route ahead in the ego frame, which the pipeline computes from the map and the command)."""
+
+    def __init__(self, extras: dict | None = None) -> None:
         self.worlds: list[WorldState] = []
         self.frames: list[SensorFrame] = []
         self.controls: list[tuple[float, float]] = []
+        self.extra_fns = dict(extras or {})
+        self.extras: dict[str, list[np.ndarray]] = {k: [] for k in self.extra_fns}
 
     def __call__(self, world: WorldState, obs: Observation, out: AgentOutput) -> None:
         if obs.sensors is None:
@@ -64,6 +69,8 @@ class EpisodeBuffer:
         self.worlds.append(world)
         self.frames.append(obs.sensors)
         self.controls.append((out.control.acceleration, out.control.steering))
+        for name, fn in self.extra_fns.items():
+            self.extras[name].append(np.asarray(fn(obs), dtype=np.float32))
 
 
 def episode_arrays(buffer: EpisodeBuffer) -> dict[str, np.ndarray]:
@@ -86,6 +93,7 @@ def episode_arrays(buffer: EpisodeBuffer) -> dict[str, np.ndarray]:
         "agent_future_mask": np.zeros((n, MAX_BOXES, FUTURE_STEPS), dtype=bool),
         "ego_future": np.zeros((n, FUTURE_STEPS, 3), dtype=np.float32),
         "command": np.array([COMMAND_ORDER.index(wd.command.kind) for wd in worlds], dtype=np.int8),
+        **{name: np.stack(values) for name, values in buffer.extras.items()},
     }
     # Positions of every vehicle id per frame, for futures.
     positions = [{v.vehicle_id: (v.x, v.y) for v in wd.others} for wd in worlds]

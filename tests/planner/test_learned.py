@@ -22,6 +22,7 @@ def _batch(B=4, seed=0):
     f = scene_features(seed)
     out = {k: (v.expand(B, *v.shape[1:]).clone() if torch.is_tensor(v) else None) for k, v in f.items() if k != "ego_poses"}
     out["ego_poses"] = torch.as_tensor(f["ego_poses"]).float()[None].expand(B, 3, 3).clone()
+    out["route"] = torch.stack([5.0 * torch.arange(16.0), torch.zeros(16)], -1)[None].expand(B, 16, 2).clone()
     return out
 
 
@@ -88,7 +89,7 @@ def test_losses_fall_when_overfitting_one_batch():
         traj, scores = head(b, torch.zeros(8, dtype=torch.long))
         losses = planning_loss(traj, scores, target, group, 0.5)
         total = sum(losses.values())
-        first = first if first is not None else {k: float(v) for k, v in losses.items()}
+        first = first if first is not None else {k: float(v.detach()) for k, v in losses.items()}
         opt.zero_grad()
         total.backward()
         opt.step()
@@ -175,3 +176,32 @@ def test_rescoring_avoids_a_car_the_best_mode_would_hit():
         assert not np.allclose(res.trajectory.x, plan.x)
     else:  # every mode hits it: all penalised alike, the ranking stands
         assert np.allclose(res.trajectory.x, plan.x)
+
+
+def test_route_points_and_along_route():
+    import numpy as np
+
+    from planner.learned import along_route, route_points
+
+    lanes = straight_lanes(3)
+    ego = EgoState(10.0, 5.0, 0.0, 20.0)  # 1 m right of lane 1's centreline (y = 4)
+    pts = route_points(lanes[1], ego)
+    assert pts.shape == (16, 2)
+    assert np.allclose(pts[:, 0], 5.0 * np.arange(16))
+    assert np.allclose(pts[:, 1], -1.0)  # the lane is 1 m to the left
+    route = torch.tensor(pts, dtype=torch.float32)[None]
+    # The polyline runs origin -> (0, -1) -> (5, -1) ... (75, -1): 76 m, then extrapolates along +x.
+    out = along_route(route, torch.tensor([[0.0, 1.0, 3.5, 100.0]]))
+    assert torch.allclose(out[0, 0], torch.zeros(2))
+    assert torch.allclose(out[0, 1], torch.tensor([0.0, -1.0]), atol=1e-5)
+    assert torch.allclose(out[0, 2], torch.tensor([2.5, -1.0]), atol=1e-5)
+    assert torch.allclose(out[0, 3], torch.tensor([99.0, -1.0]), atol=1e-4)
+
+
+def test_route_is_required_when_configured():
+    head = EgoPlanningHead(LearnedPlannerConfig(), has_flow=True)
+    b = _batch()
+    del b["route"]
+    with pytest.raises(ValueError, match="route"):
+        head(b, torch.zeros(4, dtype=torch.long))
+    assert EgoPlanningHead(LearnedPlannerConfig(use_route=False), has_flow=True)(b, torch.zeros(4, dtype=torch.long))[0].shape[0] == 4
