@@ -232,7 +232,8 @@ def _open_loop(args) -> int:
     if args.planner is not None:
         from pipeline.learned_training import open_loop_planning
 
-        result["planning"] = merged["planning"] = open_loop_planning(args.checkpoint, args.planner, args.data, split=args.split, threads=args.threads)
+        result["planning"] = merged["planning"] = open_loop_planning(args.checkpoint, args.planner, args.data, split=args.split, threads=args.threads,
+                                                                      feedback=not args.no_feedback)
     write_json(path, merged)
     print(json.dumps({k: result[k] for k in ("detection", "motion", "tracking", "planning") if k in result}, indent=2))
     print(f"metrics: {args.out / 'metrics.json'}")

@@ -134,6 +134,9 @@ class FullStackAgent(PlannerAgent):
         t0 = time.perf_counter()
         dets = None
         frame = obs.sensors
+        # A frame the perception does not run on must not leave the last frame's scene features
+        # behind for a learned planner (step() sets them anew).
+        self.perception.last_scene_features = None
         try:
             if frame is None:
                 raise ValueError("no camera frame this step")

@@ -34,7 +34,7 @@ FEATURE_KEYS = ("regions", "region_flow", "agent_queries", "agent_boxes", "agent
 
 
 def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str, *, threads: int = 2,
-                         progress: bool = True, max_frames: int | None = None) -> dict[str, Any]:
+                         progress: bool = True, max_frames: int | None = None, feedback: bool = True) -> dict[str, Any]:
     """Run the frozen perception over every frame of the split ('train', 'val' or 'all'), one
     frame at a time with the cached history, exactly as the stack runs it (each frame's backbone
     runs once; before an episode's third frame the history repeats frame 0, as in training).
@@ -45,11 +45,13 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     (F, G, 10) / box_mask and agent_future (F, G, S, 2) / agent_future_mask for the collision
     metric, and the perception's own predictions for rescoring: det_xy (F, M, S, 2) most likely
     motion mode (ego frame), det_score (F, M), det_size (F, M, 2) length, width.
-    max_frames: at most this many frames per episode (smoke runs).
+    max_frames: at most this many frames per episode (smoke runs). feedback=False: the perception
+    sees a fixed partition (straight-ahead history), the planner's ego status still the executed
+    poses, as the stack runs with perception.feedback = false.
     """
     from perception.dataset import read_manifest, split_episodes
     from perception.heads import decode_boxes
-    from perception.inference import FlowADPerception
+    from perception.inference import FlowADPerception, fixed_partition_history
     from perception.model import load_checkpoint
 
     torch.set_num_threads(threads)
@@ -68,7 +70,8 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     for e_idx, ep in enumerate(episodes):
         perception.reset()
         for k_ep, chunk, k, poses in replay_frames(ep, max_frames):
-            out = perception.forward_frame(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses,
+            seen = poses if feedback else fixed_partition_history(poses[-1], max(float(np.hypot(poses[-1][0] - poses[-2][0], poses[-1][1] - poses[-2][1])), 0.1), 3)
+            out = perception.forward_frame(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], seen,
                                            float(chunk["timestamp"][k]))
             p = out["planning"]
             for name in FEATURE_KEYS:
@@ -259,14 +262,14 @@ def train_planner(perception_checkpoint: Path, data_dir: Path, out_dir: Path, co
 
 
 def open_loop_planning(perception_checkpoint: Path, planner_checkpoint: Path, data_dir: Path, *, split: str = "val",
-                       threads: int = 2, progress: bool = True) -> dict[str, Any]:
+                       threads: int = 2, progress: bool = True, feedback: bool = True) -> dict[str, Any]:
     """The `planning` part of egoflow open-loop's metrics.json for a (perception, planner) pair."""
     head, blob = load_planner(planner_checkpoint)
     sha = file_sha256(perception_checkpoint)
     if blob["perception_sha256"] != sha:
         raise ValueError(f"--planner {planner_checkpoint} was trained on other perception features than --checkpoint {perception_checkpoint}")
-    cache = cache_scene_features(perception_checkpoint, data_dir, split, threads=threads, progress=progress)
-    return evaluate_planner(head, cache)
+    cache = cache_scene_features(perception_checkpoint, data_dir, split, threads=threads, progress=progress, feedback=feedback)
+    return {**evaluate_planner(head, cache), "feedback": feedback}
 
 
 def main(argv: list[str] | None = None) -> int:

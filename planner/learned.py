@@ -428,21 +428,30 @@ class LearnedPlanner:
             return f"ego_poses must be (3, 3), got {tuple(torch.as_tensor(f['ego_poses']).shape)}"
         return None
 
+    def _forward(self, inp: PlanningInput) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.config
+        with torch.no_grad():
+            feats = {k: torch.as_tensor(inp.features[k]).float() for k in SCENE_KEYS if k != "ego_poses" and inp.features.get(k) is not None}
+            feats["ego_poses"] = torch.as_tensor(inp.features["ego_poses"]).float()[None]
+            if cfg.use_route:
+                route = route_points(inp.reference, inp.ego)
+                if not np.isfinite(route).all():
+                    raise ValueError("the reference lane ahead is not finite")
+                feats["route"] = torch.from_numpy(route).float()[None]
+            cmd = torch.tensor([COMMANDS.index(CommandKind(inp.command))])
+            return self.head(feats, cmd)
+
     def plan(self, inp: PlanningInput) -> PlanResult:
         t0 = time.perf_counter()
         cfg = self.config
-        reason = self._check(inp)
-        if reason is None:
-            try:
-                with torch.no_grad():
-                    feats = {k: torch.as_tensor(inp.features[k]).float() for k in SCENE_KEYS if k != "ego_poses" and inp.features.get(k) is not None}
-                    feats["ego_poses"] = torch.as_tensor(inp.features["ego_poses"]).float()[None]
-                    if cfg.use_route:
-                        feats["route"] = torch.from_numpy(route_points(inp.reference, inp.ego)).float()[None]
-                    cmd = torch.tensor([COMMANDS.index(CommandKind(inp.command))])
-                    traj, scores = self.head(feats, cmd)
-            except (ValueError, RuntimeError, KeyError, IndexError) as exc:
-                reason = f"scene features do not fit the planner: {str(exc).splitlines()[0][:100]}"
+        try:
+            reason = self._check(inp)
+            if reason is None:
+                traj, scores = self._forward(inp)
+                if not (bool(torch.isfinite(traj).all()) and bool(torch.isfinite(scores).all())):
+                    reason = "the planner's output is not finite (features far outside the training range?)"
+        except Exception as exc:  # any malformed input: a typed status, never an exception (the protocol)
+            reason = f"scene features do not fit the planner: {type(exc).__name__}: {str(exc).splitlines()[0][:100] if str(exc) else ''}"
         if reason is not None:
             return self._fallback(inp, reason, t0)
         notes = []
@@ -460,6 +469,8 @@ class LearnedPlanner:
                 notes.append("rescoring changed the mode")
         k = int(np.argmax(final))
         plan = trajectory_from_ego_points(inp.ego, modes[k], cfg.dt_s)
+        if not plan.is_finite():
+            return self._fallback(inp, "the chosen mode gives a non-finite trajectory", t0)
         probs = np.exp(final - final.max())
         probs /= probs.sum()
         stats = PlanStats(1e3 * (time.perf_counter() - t0), iterations=1,

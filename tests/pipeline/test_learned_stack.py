@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
+
 import pytest
 
 from pipeline.stacks import REPO_ROOT
@@ -109,3 +111,31 @@ def test_cli_open_loop_writes_every_part_of_metrics_json(trained, capsys):
     assert {"detection", "motion", "tracking", "planning"} <= set(metrics)
     assert {"AMOTA", "MOTA", "IDS"} <= set(metrics["tracking"])
     assert metrics["planning"]["L2_3s"] == pytest.approx(manifest["metrics"]["planning"]["L2_3s"], rel=1e-4)
+
+
+@pytest.mark.skipif(not LEARNED.is_file(), reason="no shipped learned planner")
+def test_learned_stack_falls_back_on_dropped_camera_frames():
+    """Frames the perception cannot run on leave no stale features behind: the planner shifts its
+    previous plan (and says so) instead of planning from the last frame's features."""
+    from pipeline.evaluate import load_stack_config
+    from pipeline.stacks import build_stack
+    from sims.runner import run_episode
+    from sims.scenarios import get_scenario
+    from tests.pipeline.test_full_stack import _FrameMissingCamera
+
+    agent = build_stack("learned", load_stack_config(None, ()))
+    render = agent.sensor_fn
+
+    def dropping_sensor(world, road):
+        frame = render(world, road)
+        if world.step == 6:
+            return None  # no frame at all this step, right after a good one
+        return _FrameMissingCamera(frame) if world.step == 7 else frame
+
+    record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=dropping_sensor, max_steps=10)
+    statuses = [f.status for f in record.frames]
+    assert statuses[6] == statuses[7] == "fallback_shifted", statuses
+    assert all(s in ("ok", "fallback_shifted") for s in statuses)
+    events = [e for f in record.frames for e in f.events]
+    assert sum(e.startswith("perception_skipped") for e in events) == 2
+    assert all(np.isfinite([f.control.acceleration, f.control.steering]).all() for f in record.frames)

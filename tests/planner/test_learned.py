@@ -159,23 +159,34 @@ def test_missing_features_shift_the_previous_plan_then_brake():
     assert braking.trajectory.speed[-1] < braking.trajectory.speed[0]
 
 
-def test_rescoring_avoids_a_car_the_best_mode_would_hit():
-    """With rescoring on, a mode that runs into a forecast obstacle is not chosen."""
-    torch.manual_seed(0)
-    head = EgoPlanningHead(LearnedPlannerConfig(dropout=0.0), has_flow=True)
-    planner = LearnedPlanner(head)
+class _TwoModeHead(torch.nn.Module):
+    """A stand-in head: mode 0 straight on at 20 m/s (best score), mode 1 a change to the left
+    lane (y - 4 m); every other mode far behind in score."""
+
+    def __init__(self):
+        super().__init__()
+        self.config = LearnedPlannerConfig(num_modes=2, rescoring=True)
+
+    def forward(self, features, command):
+        t = 0.1 * torch.arange(1, 31)
+        straight = torch.stack([20 * t, 0 * t], -1)
+        left = torch.stack([20 * t, -4.0 * torch.clamp(t / 1.5, max=1.0)], -1)
+        traj = torch.stack([straight, left])[None, None].expand(1, 3, 2, 30, 2)
+        return traj, torch.tensor([[[2.0, 0.0]] * 3])
+
+
+def test_rescoring_switches_to_the_mode_that_misses_a_stopped_car():
     lanes = straight_lanes(3)
     ego = EgoState(0.0, 4.0, 0.0, 20.0)
     free = dataclasses.replace(lane_input(0.0, ego, (), lanes, CommandKind.KEEP_LANE), features=scene_features())
-    plan = planner.plan(free).trajectory
-    # A stopped car exactly where the chosen plan is at 2 s.
-    blocker = constant_velocity_obstacle(7, float(plan.x[20]), float(plan.y[20]), 0.0)
-    blocked = dataclasses.replace(free, obstacles=(blocker,))
+    planner = LearnedPlanner(_TwoModeHead())
+    assert planner.plan(free).trajectory.y[-1] == pytest.approx(4.0)  # straight on
+    blocked = dataclasses.replace(free, obstacles=(constant_velocity_obstacle(7, 40.0, 4.0, 0.0),))
     res = planner.plan(blocked)
-    if "rescoring changed the mode" in res.stats.reason:
-        assert not np.allclose(res.trajectory.x, plan.x)
-    else:  # every mode hits it: all penalised alike, the ranking stands
-        assert np.allclose(res.trajectory.x, plan.x)
+    assert "rescoring changed the mode" in res.stats.reason
+    assert res.trajectory.y[-1] == pytest.approx(0.0, abs=1e-6)  # the left lane
+    planner.head.config = dataclasses.replace(planner.head.config, rescoring=False)
+    assert planner.plan(blocked).trajectory.y[-1] == pytest.approx(4.0)
 
 
 def test_route_points_and_along_route():

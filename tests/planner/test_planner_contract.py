@@ -53,6 +53,12 @@ def _inp(ego=None, obstacles=(), command=CommandKind.KEEP_LANE, t=0.0):
     return dataclasses.replace(inp, features=scene_features())
 
 
+def _with_features(**changes):
+    f = scene_features()
+    f.update(changes)
+    return dataclasses.replace(_inp(), features=f)
+
+
 CASES = {
     "free road": lambda: _inp(),
     "traffic ahead": lambda: _inp(obstacles=[constant_velocity_obstacle(1, 30.0, 4.0, 15.0), constant_velocity_obstacle(2, 10.0, 8.0, 22.0)]),
@@ -62,6 +68,12 @@ CASES = {
     "overlapping obstacle": lambda: _inp(obstacles=[constant_velocity_obstacle(42, 1.0, 4.5, 20.0)]),
     "lane that does not exist": lambda: _inp(EgoState(0.0, 0.0, 0.0, 20.0), command=CommandKind.CHANGE_LEFT),
     "standing still": lambda: _inp(EgoState(0.0, 4.0, 0.0, 0.0)),
+    # Malformed scene features (only the learned planner reads them; the others must not care).
+    "features of the wrong type": lambda: _with_features(regions="not a tensor"),
+    "ragged ego poses": lambda: _with_features(ego_poses=[[0, 0, 0], [1, 0], [2, 0, 0]]),
+    "huge feature values": lambda: _with_features(regions=torch.full((1, 24, 64), 1e30)),
+    "wrong feature width": lambda: _with_features(regions=torch.zeros(1, 24, 7)),
+    "no features": lambda: dataclasses.replace(_inp(), features=None),
 }
 
 
