@@ -204,7 +204,7 @@ def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: floa
     return result.trajectory, (f"smoothing:{sm.status.value}",)
 
 
-STACK_NAMES = ("idm", "mpc-gt", "full", "learned")
+STACK_NAMES = ("idm", "mpc-gt", "full", "learned", "hybrid")
 
 
 class UnknownStackError(ValueError):
@@ -236,7 +236,8 @@ def build_full_stack(config: StackConfig, name: str = "full"):
 
 
 def build_learned_stack(config: StackConfig, name: str = "learned"):
-    """Learned perception + tracker (for rescoring) + learned planner + smoothing + controller."""
+    """Learned perception + tracker (for rescoring) + learned planner + smoothing + controller;
+    `hybrid`: the learned planner's trajectory seeds the MPC, which plans on the tracks."""
     from pipeline.full_stack import FeedbackConfig, LearnedStackAgent
     from planner.learned import LearnedPlanner, file_sha256, load_planner
 
@@ -248,7 +249,13 @@ def build_learned_stack(config: StackConfig, name: str = "learned"):
         raise ValueError(f"learned.checkpoint {lc.checkpoint} was trained on another perception model's features than perception.checkpoint {config.perception.checkpoint}")
     perception = _perception(config)
     smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
-    return LearnedStackAgent(name, perception, LearnedPlanner(head, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
+    planner = LearnedPlanner(head, name=name)
+    if name == "hybrid":
+        from planner.hybrid import HybridPlanner
+        from planner.mpc import MpcPlanner
+
+        planner = HybridPlanner(planner, MpcPlanner(config.mpc, name=name), name=name)
+    return LearnedStackAgent(name, perception, planner, config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
 
 
 def full_stack_available(config: StackConfig) -> bool:
@@ -271,6 +278,6 @@ def build_stack(name: str, config: StackConfig):
         return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother)
     if name == "full":
         return build_full_stack(config)
-    if name == "learned":
-        return build_learned_stack(config)
+    if name in ("learned", "hybrid"):
+        return build_learned_stack(config, name)
     raise UnknownStackError(f"unknown stack '{name}' (known: {', '.join(STACK_NAMES)})")

@@ -963,9 +963,11 @@ class MpcPlanner:
 
     # -- the step -----------------------------------------------------------------------------
 
-    def plan(self, inp: PlanningInput) -> PlanResult:
+    def plan(self, inp: PlanningInput, proposal: Trajectory | None = None) -> PlanResult:
         """1. validate the input; 2. build the NLP's parameters; 3. warm start from the shifted
-        previous solution; 4. solve; 5. accept, or fall back (shifted plan, then braking)."""
+        previous solution (or from `proposal`, another planner's trajectory from now at the same
+        dt, where that starts lower: the `hybrid` stack); 4. solve; 5. accept, or fall back
+        (shifted plan, then braking)."""
         cfg = self.config
         try:
             bad = self._invalid_reason(inp)
@@ -993,6 +995,9 @@ class MpcPlanner:
             self.last_problem = data
             notes.extend(data.notes)
             w0, y0 = self._warm_start(inp.time_s, data)
+            if proposal is not None:
+                w0, used = self._proposal_guess(w0, proposal, data)
+                notes.append("started from the proposal" if used else "proposal started higher: not used")
             self.last_first_solve_ms = float("nan")
             outcome = self._solve(data, w0, y0)
             self.last_first_solve_ms = outcome.solve_time_ms
@@ -1119,6 +1124,23 @@ class MpcPlanner:
                     new_obs[:, j] = src_rows[:, old[key]]
             y0[obs_rows] = new_obs
         return w0, y0
+
+    def _proposal_guess(self, w0: np.ndarray, proposal: Trajectory, data: ProblemData) -> tuple[np.ndarray, bool]:
+        """The lower-objective start of w0 and the proposal (its inputs replayed, and its motion
+        tracked with feedback from the real state, as for the shifted plan)."""
+        nlp = self.nlp
+        n = nlp.n
+        if proposal.t_s.size < n + 1 or abs(proposal.dt_s - self.config.dt_s) > 1e-9 or not proposal.is_finite():
+            return w0, False
+        U = np.column_stack([proposal.acceleration[:n], proposal.steering[:n]])
+        X = np.column_stack([proposal.x[: n + 1], proposal.y[: n + 1], proposal.heading[: n + 1], proposal.speed[: n + 1]])
+        f0 = nlp.objective(w0, data)
+        best, f_best = w0, f0 if np.isfinite(f0) else np.inf
+        for guess in (U, nlp.track_fun(U.ravel(), X.ravel(), data.x0, data.p)[0]):
+            w, f = nlp.project_eval(guess, data)
+            if np.isfinite(f) and f < f_best:
+                best, f_best = w, f
+        return best, best is not w0
 
     def _solve(self, data: ProblemData, w0: np.ndarray, y0: np.ndarray | None) -> SolveOutcome:
         if self.config.solver.name == "ipopt":

@@ -35,10 +35,17 @@ def _learned() -> LearnedPlanner:
     return LearnedPlanner(EgoPlanningHead(LearnedPlannerConfig(), has_flow=True))
 
 
+def _hybrid():
+    from planner.hybrid import HybridPlanner
+
+    return HybridPlanner(_learned(), MpcPlanner(make_config(time_budget_ms=1e4)))
+
+
 PLANNERS = {
     "idm": lambda: IdmPlanner(IdmConfig()),
     "mpc": lambda: MpcPlanner(make_config(time_budget_ms=1e4)),
     "learned": _learned,
+    "hybrid": _hybrid,
 }
 
 
