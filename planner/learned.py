@@ -53,11 +53,12 @@ class LearnedPlannerConfig:
 
     embed_dim: feature width C (must equal the perception model's); num_modes: trajectories per
     command group; num_steps at dt_s [s] (30 x 0.1 s = 3 s); num_layers / num_heads of the ego
-    query's decoder; dropout: in its attention and MLPs (the logs are small); region_enhancement: concatenate region features with their flow units
-    (needs a perception model with flow); use_agents: the query also attends to the detection
-    queries; use_route: the query also reads the command's reference lane ahead (map + command,
-    as every planner gets them) and the modes start from driving along it at the current speed
-    (off: along the current heading); rescoring: collision-aware rescoring of the modes against the obstacles' forecasts
+    query's decoder; dropout: in its attention and MLPs (the logs are small);
+    region_enhancement: concatenate region features with their flow units (needs a perception
+    model with flow); use_agents: the query also attends to the detection queries; use_route:
+    the query also reads the command's reference lane ahead (map + command, as every planner gets
+    them) and the modes start from driving along it at the current speed (off: along the current
+    heading); rescoring: collision-aware rescoring of the modes against the obstacles' forecasts
     at run time; collision_margin_m [m]: extra clearance in that check; collision_penalty: score
     (logit) subtracted from a colliding mode, scaled by the forecast's probability.
     """
