@@ -20,7 +20,7 @@ import torch
 from perception.evaluate import evaluate
 from perception.model import FlowADModel, count_parameters, load_checkpoint, save_checkpoint
 
-DATA_COMMAND = "egoflow collect --scenario highway,merge --episodes 4 --seed 0 --out data/collect"
+DATA_COMMAND = "egoflow collect --scenario highway,merge --episodes 4 --seed 0 --expert idm --out data/collect"
 # highway_seed00002 is a held-out episode of data/collect under train.split_seed = 0.
 SMALL_SET = {"scenarios": ["highway"], "episodes": 1, "seed": 2, "max_steps": 40, "expert": "idm"}
 SMALL_SET_CODE = ('perception.ship.make_small_heldout(OUT)  # = run_collect(CollectRequest(("highway",), 1, 2, OUT, '

@@ -52,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--config", type=Path, default=None)
     col.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     col.add_argument("--max-steps", type=int, default=None)
+    col.add_argument("--expert", default=None, help="who drives: mpc-gt (default) or idm (the shipped perception's dataset)")
     col.add_argument("--out", required=True, type=Path)
     col.add_argument("--no-progress", action="store_true")
 
@@ -157,7 +158,7 @@ def _evaluate(args) -> int:
 def _collect(args) -> int:
     from pipeline.collect import CollectRequest, run_collect
 
-    req = CollectRequest(args.scenario, args.episodes, args.seed, args.out, args.workers, args.config, tuple(args.set), args.max_steps)
+    req = CollectRequest(args.scenario, args.episodes, args.seed, args.out, args.workers, args.config, tuple(args.set), args.max_steps, args.expert)
     manifest = run_collect(req, progress=not args.no_progress)
     frames = sum(e["frames"] for e in manifest["episodes"])
     print(f"dataset: {args.out} ({len(manifest['episodes'])} episodes, {frames} frames)")

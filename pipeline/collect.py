@@ -36,6 +36,7 @@ class CollectRequest:
     config_path: Path | None = None
     overrides: tuple[str, ...] = ()
     max_steps: int | None = None
+    expert: str | None = None  # a privileged stack (idm or mpc-gt); None: expert_stack_name()
 
 
 ROUTE_KEY = "route_ahead"
@@ -51,8 +52,10 @@ def route_ahead(obs) -> "np.ndarray":
     return route_points(reference, ego_state(obs, 0.0, 0.0))
 
 
-def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None):
-    expert = expert_stack_name()
+EXPERTS = ("idm", "mpc-gt")
+
+
+def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None, expert: str):
     agent = build_stack(expert, config)
     rig = CameraRig(config.camera)
     buffer = EpisodeBuffer({ROUTE_KEY: route_ahead})
@@ -63,20 +66,23 @@ def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None
 
 def run_collect(req: CollectRequest, progress: bool = True) -> dict:
     validate_run_arguments(req.scenarios, req.episodes, req.seed, req.workers, req.max_steps)
+    expert = req.expert or expert_stack_name()
+    if expert not in EXPERTS:
+        raise ValueError(f"--expert must be one of {', '.join(EXPERTS)} (a privileged stack); got '{expert}'")
     config = load_stack_config(req.config_path, req.overrides)
-    meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert_stack_name(), "config": to_dict(config)}
+    meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert, "config": to_dict(config)}
     writer = DatasetWriter(req.out, config.camera, meta)
     done = writer.done()
     jobs = [(s, req.seed + e) for s in req.scenarios for e in range(req.episodes) if episode_name(s, req.seed + e) not in done]
     bar = tqdm(total=len(jobs), desc="collect", unit="episode", disable=not progress)
     if req.workers == 1 or len(jobs) <= 1:
         for scenario, seed in jobs:
-            _, _, arrays, extra = _record(scenario, seed, config, req.max_steps)
+            _, _, arrays, extra = _record(scenario, seed, config, req.max_steps, expert)
             writer.write(scenario, seed, arrays, extra)
             bar.update(1)
     else:
         with cf.ProcessPoolExecutor(max_workers=req.workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(_record, s, seed, config, req.max_steps) for s, seed in jobs]
+            futures = [pool.submit(_record, s, seed, config, req.max_steps, expert) for s, seed in jobs]
             for fut in cf.as_completed(futures):
                 scenario, seed, arrays, extra = fut.result()
                 writer.write(scenario, seed, arrays, extra)

@@ -56,3 +56,15 @@ def test_interrupted_collect_resumes(tmp_path):
     m2 = _collect(out, episodes=2)
     assert [e["name"] for e in m2["episodes"]] == names
     assert json.loads((out / "manifest.json").read_text())["episodes"] == m2["episodes"]
+
+
+def test_expert_choice_route_ahead_and_bad_expert(tmp_path):
+    m = run_collect(CollectRequest(("highway",), 1, 0, tmp_path / "idm", max_steps=6, expert="idm"), progress=False)
+    assert m["expert"] == "idm" and m["episodes"][0]["expert"] == "idm"
+    chunk = load_chunk(tmp_path / "idm", m["episodes"][0]["chunks"][0])
+    route = chunk["route_ahead"]
+    assert route.shape == (6, 16, 2)
+    # The lane ahead runs forward from about the ego: x grows by about 5 m a point, y stays small.
+    assert np.all(np.diff(route[0, :, 0]) > 4.0) and np.abs(route[0, :, 1]).max() < 6.0
+    with pytest.raises(ValueError, match="--expert"):
+        run_collect(CollectRequest(("highway",), 1, 0, tmp_path / "bad", max_steps=6, expert="full"), progress=False)
