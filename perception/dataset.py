@@ -22,6 +22,7 @@ from torch.utils.data import Dataset
 
 # One format, one error type and one checked chunk reader: the recorder's.
 from sims.recorder import FRAME_ARRAYS, DatasetError, load_chunk_file
+from sims.recorder import read_manifest as read_recorded_manifest
 
 CHUNK_KEYS = FRAME_ARRAYS
 
@@ -38,16 +39,11 @@ class EpisodeInfo:
 
 
 def read_manifest(data_dir: str | Path) -> tuple[dict, list[EpisodeInfo]]:
-    """Parse DIR/manifest.json; raise DatasetError naming the problem."""
+    """Parse DIR/manifest.json (the recorder's checked reader); raise DatasetError naming the problem."""
     data_dir = Path(data_dir)
     path = data_dir / "manifest.json"
-    if not path.is_file():
-        raise DatasetError(f"manifest not found: {path}")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"manifest {path} is not valid JSON: {exc}") from exc
-    if "episodes" not in manifest or not isinstance(manifest["episodes"], list):
+    manifest = read_recorded_manifest(data_dir)
+    if not isinstance(manifest["episodes"], list):
         raise DatasetError(f"manifest {path} has no 'episodes' list")
     episodes = []
     for i, ep in enumerate(manifest["episodes"]):

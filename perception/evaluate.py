@@ -15,7 +15,7 @@ import torch
 from tqdm import tqdm
 
 from perception.dataset import ClipDataset, read_manifest, split_episodes
-from perception.inference import FlowADPerception, fixed_partition_history
+from perception.inference import FlowADPerception, fixed_partition_like
 from perception.metrics import FrameDetections, detection_metrics, motion_metrics
 from perception.model import FlowADModel, load_checkpoint
 
@@ -40,8 +40,7 @@ def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float 
             poses.append(np.asarray(a["ego_pose"], dtype=np.float64)[:3])
             hist = [poses[0]] * max(0, 3 - len(poses)) + poses[-3:]
             if not feedback:
-                step = max(float(np.hypot(*(hist[-1][:2] - hist[-2][:2]))), 0.1)
-                hist = fixed_partition_history(tuple(hist[-1]), step, 3)
+                hist = fixed_partition_like(hist)
             det = perc.step(a["images"], a["intrinsics"], a["extrinsics"], hist, float(a["timestamp"]))
             mask = a["box_mask"].astype(bool)
             frames.append(FrameDetections(

@@ -176,6 +176,14 @@ def fixed_partition_history(pose: tuple[float, float, float], step_m: float, n: 
     return [(x - k * step_m * np.cos(h), y - k * step_m * np.sin(h), h) for k in range(n - 1, -1, -1)]
 
 
+def fixed_partition_like(poses) -> list[tuple[float, float, float]]:
+    """`fixed_partition_history` for a replayed pose history (>= 2 poses, current last), spaced by
+    the last executed step (at least 0.1 m): the feedback ablation on recorded episodes."""
+    (x0, y0, _), (x1, y1, h1) = poses[-2][:3], poses[-1][:3]
+    step = max(float(np.hypot(x1 - x0, y1 - y0)), 0.1)
+    return fixed_partition_history((float(x1), float(y1), float(h1)), step, len(poses))
+
+
 def _shift(frame: FrameState, origin: np.ndarray, ts: float) -> FrameState:
     """Express a cached frame's pose relative to the current position and its time relative to now
     (the model only uses differences; this keeps float32 exact far from the world origin)."""

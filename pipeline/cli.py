@@ -196,6 +196,10 @@ def _train_planner(args) -> int:
         raise ValueError(f"--perception {args.perception}: no such file")
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1; got {args.threads}")
+    if args.cache is not None and args.cache.exists() and not args.cache.is_dir():
+        raise ValueError(f"--cache {args.cache} exists and is not a folder")
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} exists and is not a folder")
     config = LearnedConfigFile.from_toml(args.config)
     if args.steps is not None:
         if args.steps < 1:

@@ -42,7 +42,7 @@ class CollectRequest:
 ROUTE_KEY = "route_ahead"
 
 
-def route_ahead(obs) -> "np.ndarray":
+def route_ahead(obs):
     """The reference lane of the active command ahead of the ego, in the ego frame, as the
     learned planner reads it at run time (planner.learned.route_points): (ROUTE_POINTS, 2)."""
     from pipeline.convert import ego_state, lane_context

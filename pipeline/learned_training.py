@@ -51,7 +51,7 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     """
     from perception.dataset import read_manifest, split_episodes
     from perception.heads import decode_boxes
-    from perception.inference import FlowADPerception, fixed_partition_history
+    from perception.inference import FlowADPerception, fixed_partition_like
     from perception.model import load_checkpoint
 
     torch.set_num_threads(threads)
@@ -70,7 +70,7 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     for e_idx, ep in enumerate(episodes):
         perception.reset()
         for k_ep, chunk, k, poses in replay_frames(ep, max_frames):
-            seen = poses if feedback else fixed_partition_history(poses[-1], max(float(np.hypot(poses[-1][0] - poses[-2][0], poses[-1][1] - poses[-2][1])), 0.1), 3)
+            seen = poses if feedback else fixed_partition_like(poses)
             out = perception.forward_frame(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], seen,
                                            float(chunk["timestamp"][k]))
             p = out["planning"]

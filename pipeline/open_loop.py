@@ -46,7 +46,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
     import torch
 
     from perception.dataset import read_manifest, split_episodes
-    from perception.inference import FlowADPerception, fixed_partition_history
+    from perception.inference import FlowADPerception, fixed_partition_like
     from perception.model import load_checkpoint
     from pipeline.full_stack import detections_to_world
 
@@ -67,7 +67,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
         for _, chunk, k, poses in replay_frames(ep, max_frames_per_episode):
             x, y, h = poses[-1]
             if not feedback:  # the feedback ablation: a fixed partition (see perception.evaluate)
-                poses = fixed_partition_history(poses[-1], max(float(np.hypot(x - poses[-2][0], y - poses[-2][1])), 0.1), 3)
+                poses = fixed_partition_like(poses)
             dets = perception.step(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses, float(chunk["timestamp"][k]))
             ego = _Pose(x, y, h)
             state, _ = tracker.step(state, detections_to_world(dets, ego), 0.1)

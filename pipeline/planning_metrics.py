@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from planner.types import boxes_overlap
+
 EGO_LENGTH_M = 5.0
 EGO_WIDTH_M = 2.0
 HORIZONS_S = (1.0, 2.0, 3.0)
@@ -42,23 +44,6 @@ def _headings(path: np.ndarray, start: np.ndarray, initial: float) -> np.ndarray
     return out
 
 
-def _overlap(ax, ay, ah, al, aw, bx, by, bh, bl, bw) -> bool:
-    """Separating-axis test of two oriented boxes (centre, heading, length, width)."""
-    def corners(x, y, h, length, width):
-        c, s = math.cos(h), math.sin(h)
-        return [(x + c * dx - s * dy, y + s * dx + c * dy) for dx, dy in
-                ((length / 2, width / 2), (length / 2, -width / 2), (-length / 2, -width / 2), (-length / 2, width / 2))]
-
-    ca, cb = corners(ax, ay, ah, al, aw), corners(bx, by, bh, bl, bw)
-    for h in (ah, ah + math.pi / 2, bh, bh + math.pi / 2):
-        ux, uy = math.cos(h), math.sin(h)
-        pa = [px * ux + py * uy for px, py in ca]
-        pb = [px * ux + py * uy for px, py in cb]
-        if max(pa) < min(pb) or max(pb) < min(pa):
-            return False
-    return True
-
-
 def first_collision_step(plan: np.ndarray, boxes: np.ndarray, box_mask: np.ndarray, agent_future: np.ndarray,
                          agent_future_mask: np.ndarray) -> int | None:
     """The first 0-based step at which the planned ego box (plan (S, 2), heading from its own
@@ -81,7 +66,7 @@ def first_collision_step(plan: np.ndarray, boxes: np.ndarray, box_mask: np.ndarr
                 break
             if abs(fut[k, 0] - plan[k, 0]) > 8.0 or abs(fut[k, 1] - plan[k, 1]) > 5.0:
                 continue
-            if _overlap(plan[k, 0], plan[k, 1], ego_h[k], EGO_LENGTH_M, EGO_WIDTH_M, fut[k, 0], fut[k, 1], h_ag[k], length, width):
+            if boxes_overlap((plan[k, 0], plan[k, 1], ego_h[k], EGO_LENGTH_M, EGO_WIDTH_M), (fut[k, 0], fut[k, 1], h_ag[k], length, width)):
                 return k
     return None
 

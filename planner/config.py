@@ -223,15 +223,7 @@ class MpcConfig:
     @classmethod
     def from_toml(cls, path: str | Path) -> "MpcConfig":
         """Reads a TOML file (see configs/planner/*.toml)."""
-        path = Path(path)
-        try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ValueError(f"{path}: no such config file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: {exc}") from None
-        return from_dict(cls, data)
+        return from_dict(cls, read_toml(path))
 
 
 @dataclass(frozen=True)
@@ -264,6 +256,18 @@ class SmootherConfig:
 
 
 T = TypeVar("T")
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file's table; ValueError names a missing or malformed file."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def from_dict(cls: type[T], d: Mapping[str, Any], prefix: str = "") -> T:

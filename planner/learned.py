@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from planner.config import from_dict
+from planner.config import from_dict, read_toml
 from planner.types import CommandKind, EgoState, PlanningInput, PlanResult, PlanStats, PlanStatus, Trajectory, braking_trajectory
 
 SCENE_KEYS = ("regions", "region_flow", "agent_queries", "agent_boxes", "agent_logits", "ego_poses")
@@ -119,16 +119,7 @@ class LearnedConfigFile:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "LearnedConfigFile":
-        import tomllib
-
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ValueError(f"{path}: no such config file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: {exc}") from None
-        return from_dict(cls, data)
+        return from_dict(cls, read_toml(path))
 
 
 def command_group(kind: CommandKind | str) -> int:

@@ -60,6 +60,7 @@ from planner.types import (
     PlanStats,
     PlanStatus,
     Trajectory,
+    boxes_overlap,
     braking_trajectory,
 )
 
@@ -168,23 +169,6 @@ def _forecast_track(ob: Obstacle, f_idx: int, n: int, dt: float) -> tuple[np.nda
 def _constant_velocity_track(ob: Obstacle, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     t = dt * np.arange(1, n + 1)
     return np.stack([ob.x + ob.vx * t, ob.y + ob.vy * t], axis=-1), np.full(n, ob.heading)
-
-
-def boxes_overlap(a: tuple[float, float, float, float, float], b: tuple[float, float, float, float, float]) -> bool:
-    """Separating-axis test for two boxes (x, y, heading, length, width) [m, rad]."""
-
-    def corners(x, y, h, length, width):
-        c, s = math.cos(h), math.sin(h)
-        loc = np.array([[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]])
-        return loc @ np.array([[c, s], [-s, c]]) + np.array([x, y])
-
-    ca_, cb = corners(*a), corners(*b)
-    for h in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
-        axis = np.array([math.cos(h), math.sin(h)])
-        pa, pb = ca_ @ axis, cb @ axis
-        if pa.max() < pb.min() or pb.max() < pa.min():
-            return False
-    return True
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ docstrings.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -315,3 +316,20 @@ def braking_trajectory(ego: EgoState, horizon_s: float = 3.0, dt_s: float = 0.1,
     dist = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt_s)])
     acc = np.where(v > 0, -decel_mps2, 0.0)
     return Trajectory(t, x0 + dist * np.cos(h0), y0 + dist * np.sin(h0), np.full(n, h0), v, acc, np.zeros(n))
+
+
+def boxes_overlap(a: tuple[float, float, float, float, float], b: tuple[float, float, float, float, float]) -> bool:
+    """Separating-axis test for two boxes (x, y, heading, length, width) [m, rad]."""
+
+    def corners(x, y, h, length, width):
+        c, s = math.cos(h), math.sin(h)
+        loc = np.array([[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]])
+        return loc @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+    ca_, cb = corners(*a), corners(*b)
+    for h in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
+        axis = np.array([math.cos(h), math.sin(h)])
+        pa, pb = ca_ @ axis, cb @ axis
+        if pa.max() < pb.min() or pb.max() < pa.min():
+            return False
+    return True

@@ -65,6 +65,15 @@ def test_cli_train_planner_bad_arguments(tmp_path, capsys):
 
     assert main(["train-planner", "--perception", str(tmp_path / "none.pt"), "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "manifest.json" in capsys.readouterr().err
+    (tmp_path / "manifest.json").write_text("{}")
+    (tmp_path / "afile").write_text("")
+    base = ["train-planner", "--perception", str(FLOWAD), "--data", str(tmp_path)]
+    assert main(base + ["--out", str(tmp_path / "o"), "--cache", str(tmp_path / "afile")]) == 2
+    assert "--cache" in capsys.readouterr().err
+    assert main(base + ["--out", str(tmp_path / "o"), "--steps", "0"]) == 2
+    assert "--steps" in capsys.readouterr().err
+    assert main(base + ["--out", str(tmp_path / "o"), "--config", str(tmp_path / "none.toml")]) == 2
+    assert "none.toml" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not LEARNED.is_file(), reason="no shipped learned planner")
