@@ -122,7 +122,7 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
                  configs: Iterable[str | Path | tuple[str, PerceptionConfig]] = ("flowad", "baseline"),
                  seeds: Iterable[int] = (0, 1), steps: int = 1000, *, threads: int = 2, bench_frames: int = 40,
                  bench_threads: int = 1, max_range_m: float = 50.0, max_eval_frames_per_episode: int | None = None,
-                 progress: bool = True, command: str | None = None) -> dict[str, Any]:
+                 progress: bool = True, command: str | None = None, focus_scenario: str = "highway") -> dict[str, Any]:
     """Train every config for every seed (same data, same steps), evaluate on the held-out episodes
     (objects within max_range_m), time the forward pass on `bench_threads` threads, and write
     OUT/ablation.json and OUT/ablation.md. Returns the JSON object.
@@ -143,7 +143,8 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
             metrics_path = run_dir / "metrics.json"
             model, _ = load_checkpoint(run_dir / "model.pt")
             cached = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
-            if cached and cached.get("steps") == steps and cached.get("eval", {}).get("max_range_m") == max_range_m \
+            if cached and cached.get("steps") == steps and "per_scenario" in cached \
+                    and cached.get("eval", {}).get("max_range_m") == max_range_m \
                     and cached.get("eval", {}).get("max_frames_per_episode") == max_eval_frames_per_episode:
                 res = cached
             else:
@@ -167,6 +168,11 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
             vals = [runs[name][s]["metrics"][sec][key] for s in seeds]
             mean, spread = _mean_spread(vals)
             entry[key] = {"mean": mean, "spread": spread, "values": vals}
+        # The same metrics on the held-out episodes of one scenario (the issue's targets are on highway).
+        per_sc = [runs[name][s]["metrics"].get("per_scenario", {}).get(focus_scenario) for s in seeds]
+        if all(per_sc):
+            entry[focus_scenario] = {key: dict(zip(("mean", "spread"), _mean_spread([p[sec][key] for p in per_sc])))
+                                     for sec, key in METRICS}
         entry["latency_ms"] = lat[name]
         entry["latency_ratio"] = lat[name] / lat[base_name] if base_name else None
         entry["train_wall_s"] = [runs[name][s]["train_wall_s"] for s in seeds]
@@ -176,7 +182,7 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
         "data_dir": str(data_dir), "steps": steps, "seeds": list(seeds), "threads": threads,
         "bench_threads": bench_threads, "bench_frames": bench_frames, "max_range_m": max_range_m,
         "held_out_episodes": runs[names[0]][seeds[0]]["metrics"]["eval"]["episodes"],
-        "baseline_row": base_name, "rows": table, "wall_s": round(time.perf_counter() - t0, 1),
+        "baseline_row": base_name, "focus_scenario": focus_scenario, "rows": table, "wall_s": round(time.perf_counter() - t0, 1),
         "command": command or " ".join(sys.argv),
         "spread": "population standard deviation over seeds (two seeds: half their difference)",
     }
@@ -210,6 +216,13 @@ def format_markdown(result: dict[str, Any]) -> str:
         cells = [f"{e[k]['mean']:.3f} ± {e[k]['spread']:.3f}" for _, k in METRICS]
         ratio = f"{e['latency_ratio']:.2f}" if e["latency_ratio"] is not None else "-"
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['latency_ms']:.1f} | {ratio} |")
+    focus = result.get("focus_scenario")
+    if focus and all(focus in e for e in result["rows"].values()):
+        lines += ["", f"Held-out `{focus}` episodes only:", "",
+                  "| config | " + " | ".join(k for _, k in METRICS) + " |", "|---|" + "---|" * len(METRICS)]
+        for name, e in result["rows"].items():
+            lines.append(f"| {name} | " + " | ".join(f"{e[focus][k]['mean']:.3f} ± {e[focus][k]['spread']:.3f}"
+                                                      for _, k in METRICS) + " |")
     lines += ["", "Per seed:", "", "| config | seed | " + " | ".join(k for _, k in METRICS) + " |",
               "|---|---|" + "---|" * len(METRICS)]
     for name, e in result["rows"].items():

@@ -86,7 +86,10 @@ class ClipDataset(Dataset):
     ego_future (S, 3), command () long; plus episode (index) and frame (int).
     """
 
-    def __init__(self, episodes: list[EpisodeInfo], num_frames: int, *, cache_chunks: int = 128) -> None:
+    def __init__(self, episodes: list[EpisodeInfo], num_frames: int, *, cache_chunks: int | None = None) -> None:
+        # cache_chunks: decoded chunks kept in memory (None: all). Training samples frames at
+        # random, so a cache smaller than the dataset reloads a 50-frame chunk (~40 ms) for most
+        # items; all of it costs about 150 kB per frame (a 17k-frame dataset: ~2.5 GB).
         if num_frames < 1:
             raise ValueError("num_frames must be >= 1")
         self.episodes = list(episodes)
@@ -106,7 +109,7 @@ class ClipDataset(Dataset):
             return self._cache[path]
         data = load_chunk(path)
         self._cache[path] = data
-        if len(self._cache) > self._cache_size:
+        if self._cache_size is not None and len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
         return data
 

@@ -75,8 +75,28 @@ def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", se
     det = detection_metrics(frames, max_range_m)
     mot = motion_metrics(frames, max_range_m)
     return {"detection": det, "motion": mot,
+            "per_scenario": per_scenario_metrics(frames, episodes, max_range_m, max_frames_per_episode),
             "eval": {"split": split, "episodes": [e.name for e in episodes], "frames": len(frames),
                      "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed, "feedback": feedback}}
+
+
+def per_scenario_metrics(frames: list[FrameDetections], episodes, max_range_m: float,
+                         max_frames_per_episode: int | None = None) -> dict[str, Any]:
+    """Detection and motion metrics over each scenario's episodes alone (frames in episode order,
+    as collect_predictions returns them): {scenario: {detection, motion, frames, episodes}}.
+    The held-out split mixes scenarios; targets such as "on held-out highway episodes" read here."""
+    groups: dict[str, list[FrameDetections]] = {}
+    names: dict[str, list[str]] = {}
+    i = 0
+    for ep in episodes:
+        n = min(ep.frames, max_frames_per_episode or ep.frames)
+        groups.setdefault(ep.scenario, []).extend(frames[i:i + n])
+        names.setdefault(ep.scenario, []).append(ep.name)
+        i += n
+    if i != len(frames):
+        raise ValueError(f"per-scenario split: {len(frames)} frames for episodes totalling {i}")
+    return {sc: {"detection": detection_metrics(fr, max_range_m), "motion": motion_metrics(fr, max_range_m),
+                 "frames": len(fr), "episodes": names[sc]} for sc, fr in sorted(groups.items())}
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, out_dir: str | Path | None = None, *,

@@ -121,3 +121,30 @@ def test_checkpoint_config_mismatch_is_a_clear_error(small_config, tmp_path):
 def test_evaluate_runs_on_untrained_model(synthetic_dir, small_config):
     res = evaluate(FlowADModel(small_config), synthetic_dir, split="all", max_frames_per_episode=3, progress=False)
     assert res["eval"]["frames"] == 6
+    # One scenario in the synthetic set: its breakdown is the whole result.
+    sc = res["per_scenario"]["synthetic"]
+    assert sc["frames"] == 6 and sc["episodes"] == res["eval"]["episodes"]
+    assert json.dumps(sc["detection"]) == json.dumps(res["detection"])  # NaN-safe equality
+    assert json.dumps(sc["motion"]) == json.dumps(res["motion"])
+
+
+def test_per_scenario_metrics_split_frames_by_episode():
+    from perception.dataset import EpisodeInfo
+    from perception.evaluate import per_scenario_metrics
+    from perception.metrics import FrameDetections
+
+    def frame(dx: float) -> FrameDetections:
+        gt = np.array([[10.0, 0, 0.75, 4.5, 2.0, 1.5, 0, 20, 0]])
+        pred = gt.copy()
+        pred[0, 0] += dx
+        return FrameDetections(pred_boxes=pred, pred_scores=np.array([0.9]), gt_boxes=gt,
+                               pred_traj=np.zeros((1, 6, 30, 2)), gt_future=np.zeros((1, 30, 2)),
+                               gt_future_mask=np.ones((1, 30), bool))
+
+    eps = [EpisodeInfo("a0", "a", 0, (), 2), EpisodeInfo("b0", "b", 0, (), 1), EpisodeInfo("a1", "a", 1, (), 1)]
+    # Scenario a: exact boxes; scenario b: 3 m off (a miss at every threshold below 4 m).
+    res = per_scenario_metrics([frame(0.0), frame(0.0), frame(3.0), frame(0.0)], eps, 50.0)
+    assert res["a"]["frames"] == 3 and res["a"]["episodes"] == ["a0", "a1"] and res["b"]["frames"] == 1
+    assert res["a"]["detection"]["mAP"] > 0.99 and res["b"]["detection"]["mAP"] < 0.3
+    with pytest.raises(ValueError, match="frames"):
+        per_scenario_metrics([frame(0.0)], eps, 50.0)
