@@ -3,8 +3,8 @@ no optimiser state) and manifest.json (the exact commands and seeds that produce
 its metrics on the held-out episodes and on a small regenerable held-out set).
 
 The small set exists because data/ is not committed: `make_small_heldout(dir)` records it again
-(`SMALL_SET`: the first 40 steps of the held-out highway episode, seed 2, which the training split
-never sees), and tests/perception/test_shipped_checkpoints.py compares a checkpoint's metrics on
+(`SMALL_SET`: the first 40 steps of highway seed 203 driven by idm; highway_seed00203 is a
+held-out episode of data/percep, so the training split never sees its traffic), and tests/perception/test_shipped_checkpoints.py compares a checkpoint's metrics on
 it with `manifest["metrics"]["small_set"]`.
 """
 
@@ -20,18 +20,20 @@ import torch
 from perception.evaluate import evaluate
 from perception.model import FlowADModel, count_parameters, load_checkpoint, save_checkpoint
 
-DATA_COMMAND = "egoflow collect --scenario highway,merge --episodes 4 --seed 0 --expert idm --out data/collect"
-# highway_seed00002 is a held-out episode of data/collect under train.split_seed = 0.
-SMALL_SET = {"scenarios": ["highway"], "episodes": 1, "seed": 2, "max_steps": 40, "expert": "idm"}
-SMALL_SET_CODE = ('perception.ship.make_small_heldout(OUT)  # = run_collect(CollectRequest(("highway",), 1, 2, OUT, '
+DATA_SCENARIOS = "highway,highway-dense,merge,roundabout,intersection-left,intersection-straight,intersection-right,exit"
+DATA_COMMAND = f"egoflow collect --scenario {DATA_SCENARIOS} --episodes 12 --seed 200 --expert mpc-gt --workers 2 --out data/percep"
+DATA_SEED = 200
+# highway_seed00203 is a held-out episode of data/percep under train.split_seed = 0.
+SMALL_SET = {"scenarios": ["highway"], "episodes": 1, "seed": 203, "max_steps": 40, "expert": "idm"}
+SMALL_SET_CODE = ('perception.ship.make_small_heldout(OUT)  # = run_collect(CollectRequest(("highway",), 1, 203, OUT, '
                   'max_steps=40)) with the idm expert; perception.ship.small_set_metrics(model, OUT)')
 KEYS = {"detection": ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE"), "motion": ("minADE", "minFDE", "MR")}
 
 
 def make_small_heldout(out_dir: str | Path, expert: str = "idm") -> Path:
-    """Record the small held-out set (`SMALL_SET`) into out_dir with `expert` driving (idm, the
-    expert that recorded data/collect, so the set does not change when the MPC is tuned); this is
-    `pipeline.collect.run_collect(CollectRequest(("highway",), 1, 2, OUT, max_steps=40))` with the
+    """Record the small held-out set (`SMALL_SET`) into out_dir with `expert` driving (idm: its
+    traffic is a held-out episode's, and the set does not change when the MPC is tuned); this is
+    `pipeline.collect.run_collect(CollectRequest(("highway",), 1, 203, OUT, max_steps=40))` with the
     expert pinned. Returns out_dir."""
     from pipeline import collect as pc
 
@@ -56,6 +58,10 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     out = {sec: {k: result[sec][k] for k in keys if k in result[sec]} for sec, keys in KEYS.items()}
     out["frames"] = result["eval"]["frames"]
     out["episodes"] = result["eval"]["episodes"]
+    if "per_scenario" in result:
+        out["per_scenario"] = {sc: {**{sec: {k: r[sec][k] for k in keys if k in r[sec]} for sec, keys in KEYS.items()},
+                                    "frames": r["frames"], "episodes": r["episodes"]}
+                               for sc, r in result["per_scenario"].items()}
     return out
 
 
@@ -82,7 +88,7 @@ def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_comma
         "parameters": count_parameters(model),
         "commands": {"dataset": DATA_COMMAND, "train": train_command, "evaluate": eval_command,
                      "small_set": SMALL_SET_CODE},
-        "seeds": {"train": extra.get("seed"), "split": cfg.train.split_seed, "dataset": 0,
+        "seeds": {"train": extra.get("seed"), "split": cfg.train.split_seed, "dataset": DATA_SEED,
                   "small_set": SMALL_SET["seed"]},
         "training": {k: extra.get(k) for k in ("steps", "wall_s", "threads", "train_frames", "val_frames",
                                                "train_episodes", "val_episodes")},

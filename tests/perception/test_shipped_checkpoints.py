@@ -1,6 +1,7 @@
 """The shipped checkpoints (checkpoints/flowad, checkpoints/baseline) load, match their manifests,
 and reproduce their manifest metrics on the small held-out set, which this test records again
-itself (data/ is not committed): the first 40 steps of the held-out highway episode (seed 2)."""
+itself (data/ is not committed): the first 40 steps of a held-out highway episode's
+traffic (seed 203)."""
 
 from __future__ import annotations
 
