@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--config", type=Path, default=None)
     col.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     col.add_argument("--max-steps", type=int, default=None)
-    col.add_argument("--expert", default=None, help="who drives: mpc-gt (default) or idm (the shipped perception's dataset)")
+    col.add_argument("--expert", default=None, help="who drives: mpc-gt (default) or idm")
     col.add_argument("--out", required=True, type=Path)
     col.add_argument("--no-progress", action="store_true")
 
@@ -220,11 +220,9 @@ def _open_loop(args) -> int:
     if not args.checkpoint.is_file():
         raise ValueError(f"--checkpoint {args.checkpoint}: no such file")
     if args.planner is not None:
-        from planner.learned import file_sha256, load_planner
+        from planner.learned import load_planner
 
-        _, blob = load_planner(args.planner)  # names a missing or corrupt file before any work
-        if blob["perception_sha256"] != file_sha256(args.checkpoint):
-            raise ValueError(f"--planner {args.planner} was trained on other perception features than --checkpoint {args.checkpoint}")
+        load_planner(args.planner, perception_checkpoint=args.checkpoint)  # a missing, corrupt or mismatched file, before any work
     from pipeline.open_loop import tracking_metrics
     from pipeline.results import write_json
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import concurrent.futures as cf
+import functools
 import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,13 +20,6 @@ from sims.runner import run_episode
 from sims.scenarios import get_scenario
 
 
-def expert_stack_name() -> str:
-    """The privileged expert: mpc-gt once it exists, idm until then."""
-    from pipeline.stacks import STACK_NAMES
-
-    return "mpc-gt" if "mpc-gt" in STACK_NAMES else "idm"
-
-
 @dataclass(frozen=True)
 class CollectRequest:
     scenarios: tuple[str, ...]
@@ -36,29 +30,31 @@ class CollectRequest:
     config_path: Path | None = None
     overrides: tuple[str, ...] = ()
     max_steps: int | None = None
-    expert: str | None = None  # a privileged stack (idm or mpc-gt); None: expert_stack_name()
+    expert: str | None = None  # a privileged stack (EXPERTS); None: DEFAULT_EXPERT
 
 
 ROUTE_KEY = "route_ahead"
 
 
-def route_ahead(obs):
+def route_ahead(run, obs):
     """The reference lane of the active command ahead of the ego, in the ego frame, as the
-    learned planner reads it at run time (planner.learned.route_points): (ROUTE_POINTS, 2)."""
+    learned planner reads it at run time (planner.learned.route_points), sampled as the stack
+    samples it (run: the stack's RunConfig): (ROUTE_POINTS, 2)."""
     from pipeline.convert import ego_state, lane_context
     from planner.learned import route_points
 
-    reference = lane_context(obs, 120.0, 10.0)[0]  # as the stack samples it (run.path_ahead_m, path_behind_m)
+    reference = lane_context(obs, run.path_ahead_m, run.path_behind_m)[0]
     return route_points(reference, ego_state(obs, 0.0, 0.0))
 
 
 EXPERTS = ("idm", "mpc-gt")
+DEFAULT_EXPERT = "mpc-gt"
 
 
 def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None, expert: str):
     agent = build_stack(expert, config)
     rig = CameraRig(config.camera)
-    buffer = EpisodeBuffer({ROUTE_KEY: route_ahead})
+    buffer = EpisodeBuffer({ROUTE_KEY: functools.partial(route_ahead, config.run)})
     record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=camera_sensor_fn(rig), hooks=(buffer,), max_steps=max_steps)
     extra = {"expert": expert, "end_reason": record.end_reason, "crashed": record.crashed}
     return scenario, seed, episode_arrays(buffer), extra
@@ -66,7 +62,7 @@ def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None
 
 def run_collect(req: CollectRequest, progress: bool = True) -> dict:
     validate_run_arguments(req.scenarios, req.episodes, req.seed, req.workers, req.max_steps)
-    expert = req.expert or expert_stack_name()
+    expert = req.expert or DEFAULT_EXPERT
     if expert not in EXPERTS:
         raise ValueError(f"--expert must be one of {', '.join(EXPERTS)} (a privileged stack); got '{expert}'")
     config = load_stack_config(req.config_path, req.overrides)

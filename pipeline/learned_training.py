@@ -27,10 +27,11 @@ from tqdm import tqdm
 from pipeline.collect import ROUTE_KEY
 from pipeline.open_loop import replay_frames
 from pipeline.planning_metrics import planning_metrics
-from planner.learned import (COMMANDS, EgoPlanningHead, LearnedConfigFile, LearnedPlannerConfig, collision_rescore, command_group,
+from pipeline.planning_metrics import EGO_LENGTH_M, EGO_WIDTH_M
+from planner.learned import (COMMANDS, SCENE_KEYS, EgoPlanningHead, LearnedConfigFile, collision_rescore, command_group,
                              ego_status_from_poses, file_sha256, load_planner, planning_loss, save_planner)
 
-FEATURE_KEYS = ("regions", "region_flow", "agent_queries", "agent_boxes", "agent_logits")
+FEATURE_KEYS = tuple(k for k in SCENE_KEYS if k != "ego_poses")  # the perception's part of the scene features
 
 
 def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str, *, threads: int = 2,
@@ -136,7 +137,7 @@ def predict_plans(head: EgoPlanningHead, cache: dict[str, Any], *, rescoring: bo
                 if rescoring:
                     keep = (cache["det_score"][i] >= min_agent_score).nonzero().flatten().tolist()
                     agents = [(cache["det_xy"][i, m].numpy(), float(cache["det_size"][i, m, 0]), float(cache["det_size"][i, m, 1]), 1.0) for m in keep]
-                    sc = collision_rescore(modes, sc, agents, 5.0, 2.0, cfg.collision_margin_m, cfg.collision_penalty)
+                    sc = collision_rescore(modes, sc, agents, EGO_LENGTH_M, EGO_WIDTH_M, cfg.collision_margin_m, cfg.collision_penalty)
                 plans.append(modes[int(np.argmax(sc))])
     return np.stack(plans)
 
@@ -173,8 +174,10 @@ def cached_scene_features(perception_checkpoint: Path, data_dir: Path, split: st
         return cache_scene_features(perception_checkpoint, data_dir, split, **kwargs)
     import hashlib
 
+    # Only the options that change the features enter the key (threads and progress do not).
+    shaping = {k: v for k, v in kwargs.items() if k not in ("threads", "progress")}
     key = hashlib.sha256((file_sha256(perception_checkpoint) + (Path(data_dir) / "manifest.json").read_text() + split
-                          + repr(sorted(kwargs.items()))).encode()).hexdigest()[:16]
+                          + repr(sorted(shaping.items()))).encode()).hexdigest()[:16]
     path = Path(cache_dir) / f"features_{split}_{key}.pt"
     if path.is_file():
         return torch.load(path, weights_only=False)
@@ -264,33 +267,6 @@ def train_planner(perception_checkpoint: Path, data_dir: Path, out_dir: Path, co
 def open_loop_planning(perception_checkpoint: Path, planner_checkpoint: Path, data_dir: Path, *, split: str = "val",
                        threads: int = 2, progress: bool = True, feedback: bool = True) -> dict[str, Any]:
     """The `planning` part of egoflow open-loop's metrics.json for a (perception, planner) pair."""
-    head, blob = load_planner(planner_checkpoint)
-    sha = file_sha256(perception_checkpoint)
-    if blob["perception_sha256"] != sha:
-        raise ValueError(f"--planner {planner_checkpoint} was trained on other perception features than --checkpoint {perception_checkpoint}")
+    head, _ = load_planner(planner_checkpoint, perception_checkpoint=perception_checkpoint)
     cache = cache_scene_features(perception_checkpoint, data_dir, split, threads=threads, progress=progress, feedback=feedback)
     return {**evaluate_planner(head, cache), "feedback": feedback}
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m pipeline.learned_training")
-    ap.add_argument("--perception", required=True, type=Path)
-    ap.add_argument("--data", required=True, type=Path)
-    ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--config", type=Path, default=Path("configs/learned/default.toml"))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
-    args = ap.parse_args(argv)
-    manifest = train_planner(args.perception, args.data, args.out, LearnedConfigFile.from_toml(args.config), seed=args.seed,
-                             threads=args.threads, command=" ".join(["python -m pipeline.learned_training", *(argv or sys.argv[1:])]))
-    print(json.dumps(manifest["metrics"], indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
-__all__ = ["cache_scene_features", "evaluate_planner", "open_loop_planning", "predict_plans", "train_planner", "LearnedPlannerConfig"]

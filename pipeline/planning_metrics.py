@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from planner.types import boxes_overlap
+from planner.types import boxes_overlap, path_headings
 
 EGO_LENGTH_M = 5.0
 EGO_WIDTH_M = 2.0
@@ -31,19 +31,6 @@ def l2_at(plans: np.ndarray, expert: np.ndarray, step: int) -> float:
     return float(np.linalg.norm(plans[:, step] - expert[:, step], axis=-1).mean())
 
 
-def _headings(path: np.ndarray, start: np.ndarray, initial: float) -> np.ndarray:
-    """Heading of each point of a path (S, 2) from its displacement since the previous point
-    (the first from `start`); steps shorter than 5 cm keep the previous heading."""
-    steps = np.diff(np.vstack([start[None], path]), axis=0)
-    out = np.empty(path.shape[0])
-    last = initial
-    for k, (dx, dy) in enumerate(steps):
-        if math.hypot(dx, dy) > 0.05:
-            last = math.atan2(dy, dx)
-        out[k] = last
-    return out
-
-
 def first_collision_step(plan: np.ndarray, boxes: np.ndarray, box_mask: np.ndarray, agent_future: np.ndarray,
                          agent_future_mask: np.ndarray) -> int | None:
     """The first 0-based step at which the planned ego box (plan (S, 2), heading from its own
@@ -52,14 +39,14 @@ def first_collision_step(plan: np.ndarray, boxes: np.ndarray, box_mask: np.ndarr
 
     boxes (G, >=7) [x, y, z, l, w, h, yaw, ...] now; agent_future (G, S, 2), masks (G,), (G, S)."""
     S = plan.shape[0]
-    ego_h = _headings(plan, np.zeros(2), 0.0)
+    ego_h = path_headings(plan, np.zeros(2), 0.0)
     reach = np.hypot(plan[:, 0], plan[:, 1]).max() + 15.0
     for g in np.nonzero(box_mask)[0]:
         if math.hypot(boxes[g, 0], boxes[g, 1]) > reach + 30.0:
             continue
         fut = agent_future[g]
         m = agent_future_mask[g]
-        h_ag = _headings(np.where(m[:, None], fut, boxes[g, None, :2]), boxes[g, :2], float(boxes[g, 6]))
+        h_ag = path_headings(np.where(m[:, None], fut, boxes[g, None, :2]), boxes[g, :2], float(boxes[g, 6]))
         length, width = float(boxes[g, 3]), float(boxes[g, 4])
         for k in range(S):
             if not m[k]:

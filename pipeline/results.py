@@ -15,6 +15,7 @@ import numpy as np
 
 from sims.metrics import EPISODE_METRICS, aggregate, command_responses
 from sims.runner import EpisodeRecord
+from sims.types import CommandKind
 
 LATENCY_STAGES = ("perception", "tracker", "planner", "smoothing", "total")
 TRACE_DIR = "traces"
@@ -243,9 +244,6 @@ def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[s
     }
 
 
-LATERAL_SIDE = {"change_left": -1, "turn_left": -1, "change_right": 1, "turn_right": 1, "take_exit": 1}
-
-
 def _never_reason(episode: dict, command: dict, trace: dict | None = None) -> str:
     """Why a command was never complied with, as far as the record tells: a crash or the goal
     cutting the clip short, or, from the trace, what the ego and the traffic did in the clip (a
@@ -262,7 +260,7 @@ def _never_reason(episode: dict, command: dict, trace: dict | None = None) -> st
     if hi <= lo:
         return generic
     ego, plans, others = trace["ego"][lo:hi], trace["plans"][lo:hi], trace["others"][lo:hi]
-    side = LATERAL_SIDE.get(command["command"], 0)
+    side = CommandKind(command["command"]).side
     c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
     # The plan's 3 s point in each frame's ego frame (+y = right).
     d = plans[:, -1] - ego[:, :2]

@@ -46,6 +46,14 @@ class RunConfig:
 REPO_ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 
 
+def repo_path(path: str):
+    """A config's file path: relative paths are from the repository root."""
+    from pathlib import Path
+
+    p = Path(path)
+    return p if p.is_absolute() else REPO_ROOT / p
+
+
 @dataclass(frozen=True)
 class PerceptionStackConfig:
     """checkpoint: the FlowAD model (relative paths are from the repository root);
@@ -68,10 +76,7 @@ class PerceptionStackConfig:
             raise ValueError("perception.max_forecast_modes must be >= 1")
 
     def checkpoint_path(self):
-        from pathlib import Path
-
-        path = Path(self.checkpoint)
-        return path if path.is_absolute() else REPO_ROOT / path
+        return repo_path(self.checkpoint)
 
 
 @dataclass(frozen=True)
@@ -91,10 +96,7 @@ class LearnedStackConfig:
             raise ValueError("learned.collision_margin_m and learned.collision_penalty must be >= 0")
 
     def checkpoint_path(self):
-        from pathlib import Path
-
-        path = Path(self.checkpoint)
-        return path if path.is_absolute() else REPO_ROOT / path
+        return repo_path(self.checkpoint)
 
 
 @dataclass(frozen=True)
@@ -239,14 +241,11 @@ def build_learned_stack(config: StackConfig, name: str = "learned"):
     """Learned perception + tracker (for rescoring) + learned planner + smoothing + controller;
     `hybrid`: the learned planner's trajectory seeds the MPC, which plans on the tracks."""
     from pipeline.full_stack import FeedbackConfig, LearnedStackAgent
-    from planner.learned import LearnedPlanner, file_sha256, load_planner
+    from planner.learned import LearnedPlanner, load_planner
 
     lc = config.learned
-    head, blob = load_planner(lc.checkpoint_path())
-    head.config = dataclasses.replace(head.config, rescoring=lc.rescoring, collision_margin_m=lc.collision_margin_m,
-                                      collision_penalty=lc.collision_penalty)
-    if blob["perception_sha256"] != file_sha256(config.perception.checkpoint_path()):
-        raise ValueError(f"learned.checkpoint {lc.checkpoint} was trained on another perception model's features than perception.checkpoint {config.perception.checkpoint}")
+    runtime = {"rescoring": lc.rescoring, "collision_margin_m": lc.collision_margin_m, "collision_penalty": lc.collision_penalty}
+    head, _ = load_planner(lc.checkpoint_path(), runtime, perception_checkpoint=config.perception.checkpoint_path())
     perception = _perception(config)
     smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
     planner = LearnedPlanner(head, name=name)

@@ -32,13 +32,14 @@ class ControllerConfig:
                 raise ValueError(f"controller.{name} must be > 0")
 
 
-def steering_for_curvature(curvature: float) -> float:
+def steering_for_curvature(curvature):
     """Front-wheel angle [rad] whose steady-state path curvature [1/m] is `curvature` under
     highway-env's model: yaw rate = v sin(beta) / (L/2), path heading psi + beta, beta = atan(tan(delta)/2).
-    For the CoG path, curvature = 2 sin(beta) / L, so beta = asin(kappa L / 2), delta = atan(2 tan beta)."""
-    s = float(np.clip(curvature * WHEELBASE_M / 2.0, -0.99, 0.99))
-    beta = np.arcsin(s)
-    return float(np.arctan(2.0 * np.tan(beta)))
+    For the CoG path, curvature = 2 sin(beta) / L, so beta = asin(kappa L / 2), delta = atan(2 tan beta).
+    A float for a float, an array for an array."""
+    s = np.clip(np.asarray(curvature, dtype=float) * WHEELBASE_M / 2.0, -0.99, 0.99)
+    steer = np.arctan(2.0 * np.tan(np.arcsin(s)))
+    return float(steer) if steer.ndim == 0 else steer
 
 
 def pure_pursuit_steering(x: float, y: float, heading: float, target_xy: np.ndarray) -> float:

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -35,7 +35,9 @@ import torch
 from torch import nn
 
 from planner.config import from_dict, read_toml
-from planner.types import CommandKind, EgoState, PlanningInput, PlanResult, PlanStats, PlanStatus, Trajectory, braking_trajectory
+from planner.control import steering_for_curvature
+from planner.types import (CommandKind, EgoState, PlanningInput, PlanResult, PlanStats, PlanStatus, Trajectory, braking_trajectory,
+                           path_headings)
 
 SCENE_KEYS = ("regions", "region_flow", "agent_queries", "agent_boxes", "agent_logits", "ego_poses")
 ROUTE_POINTS = 16  # the command's reference lane ahead, every ROUTE_SPACING_M from the ego
@@ -44,7 +46,8 @@ COMMANDS = tuple(CommandKind)
 NUM_GROUPS = 3  # lateral side of the command: left, none, right
 EGO_STATUS_DIM = 4
 MAX_REGIONS = 256
-WHEELBASE_M = 5.0
+# Options a run may change on a trained planner (how its modes are chosen, not the network).
+RUNTIME_OPTIONS = ("rescoring", "collision_margin_m", "collision_penalty")
 
 
 @dataclass(frozen=True)
@@ -153,8 +156,13 @@ def route_points(reference, ego: EgoState) -> np.ndarray:
     (ROUTE_POINTS, 2) [m]; beyond the lane's end the last point repeats."""
     s0, _, _ = reference.project(np.array([ego.x, ego.y]))
     pts, _ = reference.sample(s0 + ROUTE_SPACING_M * np.arange(ROUTE_POINTS))
+    return to_ego_frame(ego, pts)
+
+
+def to_ego_frame(ego: EgoState, points: np.ndarray) -> np.ndarray:
+    """World points (N, 2) [m] in the ego frame (x forward, y right)."""
     c, s = np.cos(ego.heading), np.sin(ego.heading)
-    d = pts - np.array([ego.x, ego.y])
+    d = np.asarray(points, dtype=float) - np.array([ego.x, ego.y])
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=-1)
 
 
@@ -302,22 +310,14 @@ def trajectory_from_ego_points(ego: EgoState, points: np.ndarray, dt_s: float) -
     pts = np.vstack([[0.0, 0.0], points])
     x = ego.x + c * pts[:, 0] - s * pts[:, 1]
     y = ego.y + s * pts[:, 0] + c * pts[:, 1]
-    dx, dy = np.diff(x), np.diff(y)
-    seg = np.hypot(dx, dy)
-    heading = np.empty(x.size)
-    heading[0] = ego.heading
-    for k in range(1, x.size):
-        # Standing still: keep the previous heading (arctan2 of a zero step is noise).
-        heading[k] = np.arctan2(dy[k - 1], dx[k - 1]) if seg[k - 1] > 0.05 else heading[k - 1]
-    heading = np.unwrap(heading)
+    seg = np.hypot(np.diff(x), np.diff(y))
+    xy = np.column_stack([x, y])
+    heading = np.unwrap(np.concatenate([[ego.heading], path_headings(xy[1:], xy[0], ego.heading)]))
     speed = np.concatenate([[max(ego.speed, 0.0)], seg / dt_s])
     accel = np.concatenate([np.diff(speed) / dt_s, [0.0]])
     with np.errstate(divide="ignore", invalid="ignore"):
         kappa = np.where(seg > 0.05, np.diff(heading) / np.maximum(seg, 1e-6), 0.0)
-    # highway-env's bicycle (centre of gravity at mid-length): curvature = sin(beta) / (L / 2),
-    # beta = arctan(tan(steering) / 2).
-    beta = np.arcsin(np.clip(np.concatenate([kappa, kappa[-1:]]) * WHEELBASE_M / 2, -1.0, 1.0))
-    steer = np.clip(np.arctan(2 * np.tan(beta)), -np.pi / 4, np.pi / 4)
+    steer = np.clip(steering_for_curvature(np.concatenate([kappa, kappa[-1:]])), -np.pi / 4, np.pi / 4)
     t = dt_s * np.arange(x.size)
     return Trajectory(t, x, y, heading, speed, accel, steer)
 
@@ -344,9 +344,12 @@ def save_planner(path: str | Path, head: EgoPlanningHead, *, perception_sha256: 
     tmp.replace(path)
 
 
-def load_planner(path: str | Path, config: LearnedPlannerConfig | None = None) -> tuple[EgoPlanningHead, dict]:
-    """The head and the checkpoint's metadata; `config` (run-time options) replaces the stored one
-    where only rescoring options differ. Raises LearnedPlannerError naming the problem."""
+def load_planner(path: str | Path, runtime: Mapping[str, Any] | None = None, *,
+                 perception_checkpoint: str | Path | None = None) -> tuple[EgoPlanningHead, dict]:
+    """The head and the checkpoint's metadata. runtime: RUNTIME_OPTIONS replacing the stored
+    ones (any other key is an error: the network is fixed by training); perception_checkpoint:
+    the perception file it will read features from, which must be the one it was trained on.
+    Raises LearnedPlannerError naming the problem."""
     path = Path(path)
     if not path.is_file():
         raise LearnedPlannerError(f"learned planner checkpoint not found: {path} (train one with egoflow train-planner)")
@@ -356,13 +359,14 @@ def load_planner(path: str | Path, config: LearnedPlannerConfig | None = None) -
         raise LearnedPlannerError(f"learned planner checkpoint {path} is unreadable: {type(exc).__name__}: {str(exc)[:100]}") from None
     if not isinstance(blob, dict) or blob.get("format") != "egoflow-learned-planner-1":
         raise LearnedPlannerError(f"{path} is not a learned planner checkpoint (no 'format': egoflow-learned-planner-1)")
+    if perception_checkpoint is not None and blob["perception_sha256"] != file_sha256(perception_checkpoint):
+        raise LearnedPlannerError(f"learned planner {path} was trained on another perception model's features than {perception_checkpoint}")
     stored = from_dict(LearnedPlannerConfig, blob["config"])
-    if config is not None:
-        arch = ("embed_dim", "num_modes", "num_steps", "dt_s", "num_layers", "num_heads", "dropout", "region_enhancement", "use_agents", "use_route")
-        diff = [k for k in arch if getattr(config, k) != getattr(stored, k)]
-        if diff:
-            raise LearnedPlannerError(f"{path}: config differs from the checkpoint's in {', '.join(diff)}")
-        stored = config
+    if runtime:
+        fixed = sorted(set(runtime) - set(RUNTIME_OPTIONS))
+        if fixed:
+            raise LearnedPlannerError(f"{path}: {', '.join(fixed)} is fixed by training (run-time options: {', '.join(RUNTIME_OPTIONS)})")
+        stored = replace(stored, **runtime)
     head = EgoPlanningHead(stored, bool(blob["has_flow"]))
     try:
         head.load_state_dict(blob["state_dict"])
@@ -491,12 +495,10 @@ class LearnedPlanner:
     def _agents_ego_frame(self, inp: PlanningInput) -> list[tuple[np.ndarray, float, float, float]]:
         """Obstacle forecasts (world) in the ego frame, one entry per forecast mode."""
         e = inp.ego
-        c, s = np.cos(e.heading), np.sin(e.heading)
         out = []
         for ob in inp.obstacles:
             for f in ob.forecasts:
-                d = np.asarray(f.positions, dtype=float) - np.array([e.x, e.y])
-                local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=-1)
+                local = to_ego_frame(e, f.positions)
                 if np.isfinite(local).all():
                     out.append((local, ob.length, ob.width, float(f.probability)))
         return out

@@ -1088,13 +1088,7 @@ class MpcPlanner:
             return nlp.project(nlp.tracking_guess(data), data), None
         w_map, y_map = nlp.shift_maps(steps)
         X, U = nlp.unpack(st.w[w_map])
-        # Two guesses from the shifted solution, the better kept: its inputs replayed, and its
-        # motion tracked with feedback from the real state (see MpcNlp._tracking_function).
-        w0, f0 = nlp.project_eval(U, data)
-        U_fb = nlp.track_fun(U.ravel(), X.ravel(), data.x0, data.p)[0]
-        w1, f1 = nlp.project_eval(U_fb, data)
-        if f1 < f0 or not np.isfinite(f0):
-            w0 = w1
+        w0, _ = self._best_start(U, X, data, *nlp.project_eval(U, data))
         y0 = None
         if st.y is not None:
             y0 = np.append(st.y, 0.0)[y_map]
@@ -1118,13 +1112,23 @@ class MpcPlanner:
             return w0, False
         U = np.column_stack([proposal.acceleration[:n], proposal.steering[:n]])
         X = np.column_stack([proposal.x[: n + 1], proposal.y[: n + 1], proposal.heading[: n + 1], proposal.speed[: n + 1]])
-        f0 = nlp.objective(w0, data)
-        best, f_best = w0, f0 if np.isfinite(f0) else np.inf
-        for guess in (U, nlp.track_fun(U.ravel(), X.ravel(), data.x0, data.p)[0]):
+        best, _ = self._best_start(U, X, data, w0, nlp.objective(w0, data), replay=True)
+        return best, best is not w0
+
+    def _best_start(self, U: np.ndarray, X: np.ndarray, data: ProblemData, w_best: np.ndarray, f_best: float, *,
+                    replay: bool = False) -> tuple[np.ndarray, float]:
+        """The lower-objective primal start of (w_best, f_best) and the guesses from a motion
+        (inputs U (N, 2), states X (N+1, 4)): its inputs replayed from the current state (with
+        `replay`) and its motion tracked with feedback from the current state (see
+        MpcNlp._tracking_function). A non-finite objective never wins."""
+        nlp = self.nlp
+        f_best = f_best if np.isfinite(f_best) else np.inf
+        guesses = ([U] if replay else []) + [nlp.track_fun(U.ravel(), X.ravel(), data.x0, data.p)[0]]
+        for guess in guesses:
             w, f = nlp.project_eval(guess, data)
             if np.isfinite(f) and f < f_best:
-                best, f_best = w, f
-        return best, best is not w0
+                w_best, f_best = w, f
+        return w_best, f_best
 
     def _solve(self, data: ProblemData, w0: np.ndarray, y0: np.ndarray | None) -> SolveOutcome:
         if self.config.solver.name == "ipopt":

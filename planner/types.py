@@ -333,3 +333,17 @@ def boxes_overlap(a: tuple[float, float, float, float, float], b: tuple[float, f
         if pa.max() < pb.min() or pb.max() < pa.min():
             return False
     return True
+
+
+def path_headings(path: np.ndarray, start: np.ndarray, initial: float, min_step_m: float = 0.05) -> np.ndarray:
+    """Heading [rad] of each point of a path (S, 2) from its displacement since the previous point
+    (the first from `start`); steps shorter than min_step_m keep the previous heading (`initial`
+    before the first real step): the direction of a near-zero step is noise."""
+    steps = np.diff(np.vstack([np.asarray(start, dtype=float)[None], path]), axis=0)
+    out = np.empty(path.shape[0])
+    last = initial
+    for k, (dx, dy) in enumerate(steps):
+        if math.hypot(dx, dy) > min_step_m:
+            last = math.atan2(dy, dx)
+        out[k] = last
+    return out

@@ -56,7 +56,7 @@ def test_planner_on_other_perception_features_is_refused(trained):
     from pipeline.learned_training import open_loop_planning
 
     root, data, _ = trained
-    with pytest.raises(ValueError, match="other perception features"):
+    with pytest.raises(ValueError, match="another perception model"):
         open_loop_planning(BASELINE, root / "run" / "planner.pt", data, threads=1, progress=False)
 
 

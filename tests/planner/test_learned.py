@@ -134,8 +134,14 @@ def test_checkpoint_roundtrip_and_errors(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(LearnedPlannerError, match="unreadable"):
         load_planner(tmp_path / "bad.pt")
-    with pytest.raises(LearnedPlannerError, match="num_modes"):
-        load_planner(path, LearnedPlannerConfig(num_modes=3))
+    with pytest.raises(LearnedPlannerError, match="num_modes is fixed by training"):
+        load_planner(path, {"num_modes": 3})
+    relaxed, _ = load_planner(path, {"rescoring": False, "collision_penalty": 5.0})
+    assert relaxed.config.rescoring is False and relaxed.config.collision_penalty == 5.0
+    assert relaxed.config.num_modes == head.config.num_modes
+    (tmp_path / "perception.pt").write_bytes(b"some other perception model")
+    with pytest.raises(LearnedPlannerError, match="another perception model"):
+        load_planner(path, perception_checkpoint=tmp_path / "perception.pt")
 
 
 def test_missing_features_shift_the_previous_plan_then_brake():
