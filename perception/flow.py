@@ -16,6 +16,7 @@ Units are summarised as row tokens (B, 2, Kh, R, C) (see `partition.unit_row_tok
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from perception.partition import MultiHeadAttention
@@ -34,6 +35,32 @@ def balanced_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, s
     lhs = gaussian_kl(mu_q.detach(), sigma_q.detach(), mu_p, sigma_p).sum(-1).mean()
     rhs = gaussian_kl(mu_q, sigma_q, mu_p.detach(), sigma_p.detach()).sum(-1).mean()
     return alpha * lhs + (1 - alpha) * rhs
+
+
+def gru_constant_hidden(owner: nn.Module, gru: nn.GRUCell, x: torch.Tensor, key: object, hidden_fn,
+                        params: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """`gru(x, hidden_fn())` at inference where the hidden state depends on parameters only (the
+    flow queries): its half of the GRU (W_hh h + b_hh) is computed once and cached on `owner`
+    until any of `params` or the GRU's weights change. Same formula as nn.GRUCell:
+    r, z = sigmoid(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z}), n = tanh(W_in x + b_in + r (W_hn h + b_hn)),
+    h' = n + z (h - n). x (S, C) -> (S, C)."""
+    C = gru.hidden_size
+    watched = tuple(params) + (gru.weight_ih, gru.bias_ih, gru.weight_hh, gru.bias_hh)
+    version = tuple((p._version, p.data_ptr()) for p in watched)
+    cache = owner.__dict__.setdefault("_gru_cache", {})
+    hit = cache.get((key, x.shape[0]))
+    if hit is None or hit[0] != version:
+        with torch.no_grad():
+            h = hidden_fn().reshape(x.shape[0], C).contiguous()
+            gh = F.linear(h, gru.weight_hh, gru.bias_hh)
+            rows = gru.bias_ih + torch.cat([gh[:, : 2 * C], torch.zeros_like(h)], dim=1)  # input bias + hidden r, z
+            hit = (version, rows, gh[:, 2 * C:].contiguous(), h, gru.weight_ih.t().contiguous())
+        cache[(key, x.shape[0])] = hit
+    _, rows, h_n, h, w_t = hit
+    gi = torch.addmm(rows, x, w_t)
+    r, z = torch.sigmoid(gi[:, : 2 * C]).chunk(2, dim=1)
+    n = torch.tanh(torch.addcmul(gi[:, 2 * C:], r, h_n))
+    return torch.lerp(n, h, z)
 
 
 class LatentHead(nn.Module):
@@ -85,8 +112,12 @@ class SpatialFlow(nn.Module):
         first unit of each half in the previous frame. Returns predicted units (B, L, 2, Kh, R, C)."""
         B, L, two, Kh, R, C = tokens.shape
         prev = torch.cat([prev_first[:, :, :, None], tokens[:, :, :, :-1]], dim=3)  # f_{j-1}
-        hidden = (self.queries + self.row_embed).expand(B, L, two, Kh, R, C)
-        q_hat = self.gru(prev.reshape(-1, C), hidden.reshape(-1, C)).reshape(-1, R, C)  # transition state
+        hidden = lambda: (self.queries + self.row_embed).expand(B, L, two, Kh, R, C)
+        if torch.is_grad_enabled():
+            q_hat = self.gru(prev.reshape(-1, C), hidden().reshape(-1, C))
+        else:
+            q_hat = gru_constant_hidden(self, self.gru, prev.reshape(-1, C), B, hidden, (self.queries, self.row_embed))
+        q_hat = q_hat.reshape(-1, R, C)  # transition state
         f_hat = self.cross(prev.reshape(-1, R, C), q_hat)
         return f_hat.reshape(B, L, two, Kh, R, C)
 
@@ -115,8 +146,13 @@ class TemporalFlow(nn.Module):
         """Predict frame t's units from frame t-1's: prev_tokens (B, L, U, R, C) -> (B, L, U, R, C)."""
         B, L, U, R, C = prev_tokens.shape
         t = min(t, self.queries.shape[1] - 1)
-        hidden = (self.queries[:, t] + self.row_embed).expand(B, L, U, R, C)
-        q_hat = self.gru(prev_tokens.reshape(-1, C), hidden.reshape(-1, C)).reshape(B * L, U * R, C)
+        hidden = lambda: (self.queries[:, t] + self.row_embed).expand(B, L, U, R, C)
+        if torch.is_grad_enabled():
+            q_hat = self.gru(prev_tokens.reshape(-1, C), hidden().reshape(-1, C))
+        else:
+            q_hat = gru_constant_hidden(self, self.gru, prev_tokens.reshape(-1, C), (t, B), hidden,
+                                        (self.queries, self.row_embed))
+        q_hat = q_hat.reshape(B * L, U * R, C)
         pos = self.unit_pos.transpose(0, 1).expand(B, L, U * R, C).reshape(B * L, U * R, C)
         out = self.cross(prev_tokens.reshape(B * L, U * R, C), q_hat, pos, pos)
         return out.reshape(B, L, U, R, C)

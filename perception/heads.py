@@ -60,13 +60,13 @@ class ObjectFlowEnhancement(nn.Module):
         d = C // self.h
         q = self.q(self.norm(query)).reshape(B, M, self.h, d).transpose(1, 2)  # (B, h, M, d)
         k, v = self.kv(tokens).reshape(B, S, 2, self.h, d).permute(2, 0, 3, 1, 4)  # (B, h, S, d) each
-        logits = q @ k.transpose(-1, -2) / math.sqrt(d)  # (B, h, M, S)
-        mask = covered[:, None]  # (B, 1, M, S)
-        logits = logits.masked_fill(~mask, float("-inf"))
-        any_cov = covered.any(-1)[:, None, :, None]  # (B, 1, M, 1)
-        attn = torch.softmax(torch.where(any_cov, logits, torch.zeros_like(logits)), dim=-1)
-        out = (attn @ v).transpose(1, 2).reshape(B, M, C)
-        out = torch.where(any_cov[:, 0], out, torch.zeros_like(out))
+        # Units a query's points do not fall on get a -1e9 logit: exactly zero weight after the
+        # softmax, as -inf would give, without NaN rows for queries that cover no unit at all
+        # (their output is zeroed below). Fewer tensor ops than masking: this runs per layer.
+        bias = (covered.to(q.dtype) - 1.0).mul_(1e9)[:, None]  # (B, 1, M, S)
+        attn = torch.softmax(torch.add(bias, q @ k.transpose(-1, -2), alpha=1.0 / math.sqrt(d)), dim=-1)
+        any_cov = covered.any(-1, keepdim=True).to(q.dtype)  # (B, M, 1)
+        out = (attn @ v).transpose(1, 2).reshape(B, M, C) * any_cov
         return query + self.out(out)
 
 
@@ -76,17 +76,15 @@ def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, col_
 
     uv (B, M P, 2) [pixels] in camera cam (B, M P), valid (B, M P); col_units[level] (B, N w_l).
     """
-    B, MP, _ = uv.shape
+    B = uv.shape[0]
+    ids = torch.arange(num_units)
     masks = []
     for _, cu in sorted(col_units.items()):
         w = cu.shape[1] // num_cameras
-        col = torch.floor(uv[..., 0] * w / image_width).long().clamp(0, w - 1) + cam * w  # ring column
-        unit = torch.gather(cu, 1, col)  # (B, M P)
-        unit = torch.where(valid & (unit >= 0), unit, torch.full_like(unit, num_units))
-        hit = torch.zeros(B, num_queries, num_units + 1)
-        hit.scatter_add_(2, unit.reshape(B, num_queries, -1), torch.ones(B, num_queries, MP // num_queries))
-        masks.append(hit[..., :num_units] > 0)
-    return torch.cat(masks, dim=-1)
+        col = torch.floor(uv[..., 0] * (w / image_width)).long().clamp_(0, w - 1) + cam * w  # ring column
+        unit = torch.gather(cu, 1, col).masked_fill_(~valid, -1)  # (B, M P), -1: no unit
+        masks.append((unit.view(B, num_queries, -1, 1) == ids).any(2))
+    return masks[0] if len(masks) == 1 else torch.cat(masks, dim=-1)
 
 
 class DecoderLayer(nn.Module):

@@ -133,6 +133,39 @@ def test_object_enhancement_masks_uncovered_queries():
     assert torch.allclose(out[0, 1:], q[0, 1:]) and not torch.allclose(out[0, 0], q[0, 0])
 
 
+def test_object_enhancement_equals_masked_softmax_attention():
+    # The -1e9 logit bias is exactly the -inf mask of plain masked attention for covered queries.
+    torch.manual_seed(0)
+    enh = ObjectFlowEnhancement(16, 4)
+    torch.nn.init.normal_(enh.out.weight)
+    q, tokens = torch.randn(2, 5, 16), torch.randn(2, 7, 16)
+    covered = torch.rand(2, 5, 7) > 0.6
+    covered[0, 1] = False  # a query that covers nothing
+    out = enh(q, tokens, covered)
+    qh = enh.q(enh.norm(q)).reshape(2, 5, 4, 4).transpose(1, 2)
+    k, v = enh.kv(tokens).reshape(2, 7, 2, 4, 4).permute(2, 0, 3, 1, 4)
+    logits = (qh @ k.transpose(-1, -2) / 2.0).masked_fill(~covered[:, None], float("-inf"))
+    attn = torch.nan_to_num(torch.softmax(logits, -1))
+    ref = (attn @ v).transpose(1, 2).reshape(2, 5, 16) * covered.any(-1, keepdim=True)
+    assert torch.allclose(out, q + enh.out(ref), atol=1e-6)
+    assert torch.allclose(out[0, 1], q[0, 1] + enh.out.bias)
+
+
+def test_gru_with_constant_hidden_equals_grucell_and_follows_parameter_changes():
+    from perception.flow import gru_constant_hidden
+
+    torch.manual_seed(0)
+    gru, owner = torch.nn.GRUCell(8, 8), torch.nn.Module()
+    h = torch.nn.Parameter(torch.randn(1, 8))
+    x = torch.randn(5, 8)
+    with torch.no_grad():
+        got = gru_constant_hidden(owner, gru, x, "k", lambda: h.expand(5, 8), (h,))
+        assert torch.allclose(got, gru(x, h.expand(5, 8)), atol=1e-6)
+        h.add_(1.0)  # the cached hidden half must not go stale
+        got = gru_constant_hidden(owner, gru, x, "k", lambda: h.expand(5, 8), (h,))
+        assert torch.allclose(got, gru(x, h.expand(5, 8)), atol=1e-6)
+
+
 def test_motion_head_shapes():
     traj, logits = MotionHead(dim=16, modes=6, steps=30)(torch.randn(2, 5, 16), torch.zeros(2, 5, 10))
     assert traj.shape == (2, 5, 6, 30, 2) and logits.shape == (2, 5, 6)
