@@ -74,7 +74,7 @@ def _toggle(spec: str) -> tuple[str, PerceptionConfig]:
 
 
 def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: int, steps: int, threads: int,
-                    progress: bool) -> dict[str, Any]:
+                    progress: bool, extra_data: tuple[Path, ...] = ()) -> dict[str, Any]:
     from perception.train import train
 
     summary_path = run_dir / "train_summary.json"
@@ -82,13 +82,21 @@ def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: 
     if summary_path.is_file() and model_path.is_file():
         summary = json.loads(summary_path.read_text())
         blob = torch.load(model_path, map_location="cpu", weights_only=False)
-        if summary.get("steps") == steps and summary.get("seed") == seed and blob.get("config") == cfg.to_dict():
+        same_data = (_same_path(summary.get("data_dir"), data_dir)
+                     and [Path(d).resolve() for d in summary.get("extra_data", [])] == [Path(d).resolve() for d in extra_data])
+        if summary.get("steps") == steps and summary.get("seed") == seed and blob.get("config") == cfg.to_dict() \
+                and same_data:
             summary["reused"] = True
             return summary
-    cmd = (f"python -m perception.train --data {data_dir} --config <ablation:{run_dir.name}> --out {run_dir} "
+    extra = f" --extra-data {','.join(str(d) for d in extra_data)}" if extra_data else ""
+    cmd = (f"egoflow train --data {data_dir}{extra} --config <ablation:{run_dir.name}> --out {run_dir} "
            f"--epochs 1000 --max-steps {steps} --seed {seed} --threads {threads}")
     return train(data_dir, cfg, run_dir, epochs=1000, seed=seed, threads=threads, max_steps=steps, resume=True,
-                 progress=progress, command=cmd)
+                 progress=progress, command=cmd, extra_data=extra_data)
+
+
+def _same_path(a: str | Path | None, b: str | Path) -> bool:
+    return a is not None and Path(a).resolve() == Path(b).resolve()
 
 
 def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0) -> dict[str, float]:
@@ -122,11 +130,14 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
                  configs: Iterable[str | Path | tuple[str, PerceptionConfig]] = ("flowad", "baseline"),
                  seeds: Iterable[int] = (0, 1), steps: int = 1000, *, threads: int = 2, bench_frames: int = 40,
                  bench_threads: int = 1, max_range_m: float = 50.0, max_eval_frames_per_episode: int | None = None,
-                 progress: bool = True, command: str | None = None, focus_scenario: str = "highway") -> dict[str, Any]:
+                 progress: bool = True, command: str | None = None, focus_scenario: str = "highway",
+                 extra_data: Iterable[str | Path] = ()) -> dict[str, Any]:
     """Train every config for every seed (same data, same steps), evaluate on the held-out episodes
     (objects within max_range_m), time the forward pass on `bench_threads` threads, and write
-    OUT/ablation.json and OUT/ablation.md. Returns the JSON object.
+    OUT/ablation.json and OUT/ablation.md. Returns the JSON object. extra_data: more datasets
+    used for training only (data_dir's held-out episodes stay the evaluation set).
     """
+    extra_data = tuple(Path(d) for d in extra_data)
     data_dir, out = Path(data_dir), Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     seeds = tuple(int(s) for s in seeds)
@@ -139,7 +150,7 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
     for name, cfg in rows:
         for seed in seeds:
             run_dir = out / "runs" / f"{name}_s{seed}"
-            summary = _train_or_reuse(data_dir, cfg, run_dir, seed, steps, threads, progress)
+            summary = _train_or_reuse(data_dir, cfg, run_dir, seed, steps, threads, progress, extra_data)
             metrics_path = run_dir / "metrics.json"
             model, _ = load_checkpoint(run_dir / "model.pt")
             cached = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
@@ -179,7 +190,7 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
         entry["per_seed"] = {str(s): {key: runs[name][s]["metrics"][sec][key] for sec, key in METRICS} for s in seeds}
         table[name] = entry
     result = {
-        "data_dir": str(data_dir), "steps": steps, "seeds": list(seeds), "threads": threads,
+        "data_dir": str(data_dir), "extra_data": [str(d) for d in extra_data], "steps": steps, "seeds": list(seeds), "threads": threads,
         "bench_threads": bench_threads, "bench_frames": bench_frames, "max_range_m": max_range_m,
         "held_out_episodes": runs[names[0]][seeds[0]]["metrics"]["eval"]["episodes"],
         "baseline_row": base_name, "focus_scenario": focus_scenario, "rows": table, "wall_s": round(time.perf_counter() - t0, 1),
@@ -206,7 +217,9 @@ def format_markdown(result: dict[str, Any]) -> str:
     """The ablation table as Markdown: mean ± spread over seeds per metric, latency and ratio."""
     seeds = result["seeds"]
     lines = [f"# FlowAD ablation: {result['steps']} training steps, seeds {', '.join(map(str, seeds))}", "",
-             f"Data `{result['data_dir']}`; held-out episodes {', '.join(result['held_out_episodes'])}; objects "
+             f"Data `{result['data_dir']}`"
+             + (f" (training also on {', '.join(f'`{d}`' for d in result['extra_data'])})" if result.get("extra_data") else "")
+             + f"; held-out episodes {', '.join(result['held_out_episodes'])}; objects "
              f"within {result['max_range_m']:g} m. Values: mean ± {result['spread']}. Latency: median per-frame "
              f"forward (six cameras, T-frame history cached) on {result['bench_threads']} thread(s), all rows "
              f"interleaved in one run; ratio against `{result['baseline_row']}`.", "",

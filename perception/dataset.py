@@ -159,13 +159,22 @@ class ClipDataset(Dataset):
         }
 
 
-def open_dataset(data_dir: str | Path, num_frames: int, *, val_fraction: float, seed: int
-                 ) -> tuple[ClipDataset, ClipDataset, dict]:
-    """(train, val, manifest) datasets split by episode."""
+def open_dataset(data_dir: str | Path, num_frames: int, *, val_fraction: float, seed: int,
+                 extra_dirs: tuple[str | Path, ...] = ()) -> tuple[ClipDataset, ClipDataset, dict]:
+    """(train, val, manifest) datasets split by episode. Every episode of `extra_dirs` (datasets
+    recorded with the same camera rig) is training data: the held-out split of `data_dir` stays
+    what it is without them, so held-out metrics stay comparable."""
     manifest, episodes = read_manifest(data_dir)
     if not episodes:
         raise DatasetError(f"manifest {Path(data_dir) / 'manifest.json'} lists no episodes")
     train, val = split_episodes(episodes, val_fraction, seed)
+    for extra in extra_dirs:
+        extra_manifest, extra_episodes = read_manifest(extra)
+        if extra_manifest.get("camera") != manifest.get("camera"):
+            raise DatasetError(f"{extra}: recorded with another camera rig than {data_dir} (manifest 'camera' differs)")
+        if Path(extra).resolve() == Path(data_dir).resolve():
+            raise DatasetError(f"{extra}: is the main dataset itself (its held-out episodes would leak into training)")
+        train = train + extra_episodes
     return ClipDataset(train, num_frames), ClipDataset(val, num_frames), manifest
 
 

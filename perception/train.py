@@ -72,31 +72,33 @@ def plot_losses(csv_path: Path, png_path: Path) -> None:
 
 def train(data_dir: str | Path, config: PerceptionConfig, out_dir: str | Path, epochs: int = 3, seed: int = 0,
           threads: int = 2, *, max_steps: int | None = None, resume: bool = True, progress: bool = True,
-          command: str | None = None) -> dict[str, Any]:
+          command: str | None = None, extra_data: tuple[str | Path, ...] = ()) -> dict[str, Any]:
     """Train and return a summary {steps, epochs, wall_s, final_losses, train_frames, val_frames, ...}.
 
     data_dir: a dataset written by `egoflow collect`; out_dir: where losses.csv/png, last.pt and
     model.pt go; epochs: passes over the training episodes (max_steps caps the total); seed: all
-    random choices; threads: torch CPU threads.
+    random choices; threads: torch CPU threads; extra_data: more datasets whose every episode is
+    training data (data_dir's held-out split is unchanged).
     """
     # Denormal floats late in training slow CPU kernels many-fold; flushing them is process-wide
     # processor state, so it is switched back off when training ends.
     torch.set_flush_denormal(True)
     try:
         return _train(data_dir, config, out_dir, epochs, seed, threads, max_steps=max_steps, resume=resume,
-                      progress=progress, command=command)
+                      progress=progress, command=command, extra_data=tuple(extra_data))
     finally:
         torch.set_flush_denormal(False)
 
 
-def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resume, progress, command) -> dict[str, Any]:
+def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resume, progress, command,
+           extra_data=()) -> dict[str, Any]:
     torch.set_num_threads(threads)
     seed_everything(seed)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tc = config.train
     train_ds, val_ds, manifest = open_dataset(data_dir, config.model.num_frames, val_fraction=tc.val_fraction,
-                                               seed=tc.split_seed)
+                                               seed=tc.split_seed, extra_dirs=extra_data)
     if len(train_ds) == 0:
         raise ValueError(f"{data_dir}: no training frames after the episode split")
     gen = torch.Generator().manual_seed(seed)
@@ -184,7 +186,8 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
         "steps": step, "epochs": epochs, "seed": seed, "threads": threads, "wall_s": round(wall, 1),
         "final_losses": last_losses, "train_frames": len(train_ds), "val_frames": len(val_ds),
         "train_episodes": [e.name for e in train_ds.episodes], "val_episodes": [e.name for e in val_ds.episodes],
-        "parameters": count_parameters(model), "data_dir": str(data_dir), "split_seed": tc.split_seed,
+        "parameters": count_parameters(model), "data_dir": str(data_dir),
+        "extra_data": [str(d) for d in extra_data], "split_seed": tc.split_seed,
         "command": command or " ".join(sys.argv),
     }
     save_checkpoint(out / "model.pt", model, extra=summary)

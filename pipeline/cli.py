@@ -23,6 +23,13 @@ def _scenario_list(text: str) -> tuple[str, ...]:
     return names
 
 
+def _path_list(text: str) -> tuple[Path, ...]:
+    paths = tuple(Path(s.strip()) for s in text.split(",") if s.strip())
+    if not paths:
+        raise argparse.ArgumentTypeError("empty path list")
+    return paths
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="egoflow", description="Modular FlowAD-style driving stack and its highway-env harness")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -52,12 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--config", type=Path, default=None)
     col.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     col.add_argument("--max-steps", type=int, default=None)
-    col.add_argument("--expert", default=None, help="who drives: mpc-gt (default) or idm")
+    col.add_argument("--expert", default=None, help="who drives: mpc-gt (default), idm, or full (perception-driven: perception training data only)")
     col.add_argument("--out", required=True, type=Path)
     col.add_argument("--no-progress", action="store_true")
 
     tr = sub.add_parser("train", help="train the FlowAD perception model on a collected dataset")
     tr.add_argument("--data", required=True, type=Path)
+    tr.add_argument("--extra-data", type=_path_list, default=(), metavar="DIR[,DIR]",
+                    help="more datasets used for training only (e.g. collected with --expert full); --data's held-out split is unchanged")
     tr.add_argument("--config", required=True, type=Path, help="configs/perception/*.toml")
     tr.add_argument("--out", required=True, type=Path)
     tr.add_argument("--epochs", type=int, default=None)
@@ -91,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ab = sub.add_parser("ablation", help="train + evaluate perception configs over seeds: ablation.md/json")
     ab.add_argument("--data", required=True, type=Path)
+    ab.add_argument("--extra-data", type=_path_list, default=(), metavar="DIR[,DIR]",
+                    help="more datasets used for training only; --data's held-out episodes are the evaluation set")
     ab.add_argument("--out", required=True, type=Path)
     ab.add_argument("--configs", default="flowad,baseline", help="names in configs/perception, TOML paths, or 'modules' for one row per module")
     ab.add_argument("--seeds", default="0,1")
@@ -175,10 +186,14 @@ def _train(args) -> int:
         raise ValueError(f"--threads must be >= 1; got {args.threads}")
     if not (args.data / "manifest.json").is_file():
         raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
+    for extra in args.extra_data:
+        if not (extra / "manifest.json").is_file():
+            raise ValueError(f"--extra-data {extra}: no manifest.json (make one with egoflow collect)")
     config = apply_overrides(load_config(args.config), list(args.set))
     kwargs = {} if args.epochs is None else {"epochs": args.epochs}
     summary = train(args.data, config, args.out, seed=args.seed, threads=args.threads, max_steps=args.max_steps,
-                    progress=not args.no_progress, command="egoflow " + " ".join(sys.argv[1:]), **kwargs)
+                    progress=not args.no_progress, command="egoflow " + " ".join(sys.argv[1:]),
+                    extra_data=args.extra_data, **kwargs)
     print(f"trained {summary.get('steps')} steps in {summary.get('wall_s', 0):.0f} s -> {args.out / 'model.pt'}")
     return 0
 
@@ -258,8 +273,11 @@ def _ablation(args) -> int:
     for c in (c.strip() for c in args.configs.split(",") if c.strip()):
         # 'modules' expands to one row per module, each switched in the default model.
         configs.extend(module_ablation_configs()) if c == "modules" else configs.append(c)
+    for extra in args.extra_data:
+        if not (extra / "manifest.json").is_file():
+            raise ValueError(f"--extra-data {extra}: no manifest.json (make one with egoflow collect)")
     run_ablation(args.data, args.out, configs=configs, seeds=seeds, steps=args.steps, threads=args.threads,
-                 command="egoflow " + " ".join(sys.argv[1:]))
+                 command="egoflow " + " ".join(sys.argv[1:]), extra_data=args.extra_data)
     print((args.out / "ablation.md").read_text())
     return 0
 

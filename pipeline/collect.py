@@ -30,7 +30,7 @@ class CollectRequest:
     config_path: Path | None = None
     overrides: tuple[str, ...] = ()
     max_steps: int | None = None
-    expert: str | None = None  # a privileged stack (EXPERTS); None: DEFAULT_EXPERT
+    expert: str | None = None  # who drives (DRIVERS); None: DEFAULT_EXPERT
 
 
 ROUTE_KEY = "route_ahead"
@@ -47,7 +47,11 @@ def route_ahead(run, obs):
     return route_points(reference, ego_state(obs, 0.0, 0.0))
 
 
-EXPERTS = ("idm", "mpc-gt")
+EXPERTS = ("idm", "mpc-gt")  # privileged drivers: their motion is a target the learned planner imitates
+# `full` drives on its own perception: the states it gets itself into (cars close by while it
+# changes lanes, mid-lane poses) are rare under an expert, so its episodes are perception
+# training data (DAgger-style; labels are still the simulator's), never imitation targets.
+DRIVERS = EXPERTS + ("full",)
 DEFAULT_EXPERT = "mpc-gt"
 
 
@@ -63,10 +67,11 @@ def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None
 def run_collect(req: CollectRequest, progress: bool = True) -> dict:
     validate_run_arguments(req.scenarios, req.episodes, req.seed, req.workers, req.max_steps)
     expert = req.expert or DEFAULT_EXPERT
-    if expert not in EXPERTS:
-        raise ValueError(f"--expert must be one of {', '.join(EXPERTS)} (a privileged stack); got '{expert}'")
+    if expert not in DRIVERS:
+        raise ValueError(f"--expert must be one of {', '.join(DRIVERS)}; got '{expert}'")
     config = load_stack_config(req.config_path, req.overrides)
-    meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert, "config": to_dict(config)}
+    meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert, "privileged_expert": expert in EXPERTS,
+            "config": to_dict(config)}
     writer = DatasetWriter(req.out, config.camera, meta)
     done = writer.done()
     jobs = [(s, req.seed + e) for s in req.scenarios for e in range(req.episodes) if episode_name(s, req.seed + e) not in done]

@@ -63,14 +63,16 @@ def detections_to_world(dets, ego) -> list[Detection]:
     return out
 
 
-def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1) -> tuple[Obstacle, ...]:
+def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
+                        use_perception_forecasts: bool = True) -> tuple[Obstacle, ...]:
     """Tracks as planner obstacles with their most likely motion modes (renormalised), or a
-    constant-velocity forecast for tracks without one. The MPC has a fixed number of forecast
-    slots: six modes per car would leave room for a single car."""
+    constant-velocity forecast for tracks without one (for every track when
+    use_perception_forecasts is False). The MPC has a fixed number of forecast slots: six modes
+    per car would leave room for a single car."""
     obstacles = []
     for tr in tracks:
         forecasts = []
-        if tr.forecasts is not None and tr.forecasts.shape[1] >= horizon_steps:
+        if use_perception_forecasts and tr.forecasts is not None and tr.forecasts.shape[1] >= horizon_steps:
             probs = tr.forecast_probs if tr.forecast_probs is not None else np.full(len(tr.forecasts), 1.0 / len(tr.forecasts))
             order = [k for k in np.argsort(-probs)[:max_modes] if probs[k] >= min_probability] or [int(np.argmax(probs))]
             total = float(sum(probs[k] for k in order))
@@ -153,7 +155,8 @@ class FullStackAgent(PlannerAgent):
         steps = int(round(run.forecast_horizon_s / obs.dt_s))
         tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
         pc = self.config.perception
-        obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability)
+        obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability,
+                                        use_perception_forecasts=pc.forecast_source == "perception")
         latency["tracker"] = 1e3 * (time.perf_counter() - t1)
         return obstacles
 

@@ -51,6 +51,7 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     poses, as the stack runs with perception.feedback = false.
     """
     from perception.dataset import read_manifest, split_episodes
+    from pipeline.collect import EXPERTS
     from perception.heads import decode_boxes
     from perception.inference import FlowADPerception, fixed_partition_like
     from perception.model import load_checkpoint
@@ -58,7 +59,11 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     torch.set_num_threads(threads)
     model, _ = load_checkpoint(perception_checkpoint)
     perception = FlowADPerception(model, score_threshold=0.0)
-    _, episodes = read_manifest(data_dir)
+    manifest, episodes = read_manifest(data_dir)
+    driver = manifest.get("expert")
+    if driver is not None and driver not in EXPERTS:
+        raise ValueError(f"{data_dir}: driven by '{driver}', not an expert ({', '.join(EXPERTS)}): "
+                         "its motion is no imitation target (perception training data only)")
     if split != "all":
         train, val = split_episodes(episodes, model.config.train.val_fraction, model.config.train.split_seed)
         episodes = train if split == "train" else val

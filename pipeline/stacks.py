@@ -54,6 +54,9 @@ def repo_path(path: str):
     return p if p.is_absolute() else REPO_ROOT / p
 
 
+FORECAST_SOURCES = ("perception", "tracker")
+
+
 @dataclass(frozen=True)
 class PerceptionStackConfig:
     """checkpoint: the FlowAD model (relative paths are from the repository root);
@@ -66,6 +69,9 @@ class PerceptionStackConfig:
     threads: int = 1
     max_forecast_modes: int = 2  # most likely motion modes per track handed to the planner
     min_mode_probability: float = 0.1
+    # Where the planner's obstacle forecasts come from: "perception" (the motion head's modes,
+    # attached to their tracks) or "tracker" (constant velocity from the Kalman state).
+    forecast_source: str = "perception"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -74,6 +80,8 @@ class PerceptionStackConfig:
             raise ValueError("perception.threads must be >= 1")
         if self.max_forecast_modes < 1:
             raise ValueError("perception.max_forecast_modes must be >= 1")
+        if self.forecast_source not in FORECAST_SOURCES:
+            raise ValueError(f"perception.forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {self.forecast_source!r}")
 
     def checkpoint_path(self):
         return repo_path(self.checkpoint)

@@ -84,7 +84,8 @@ class TrackerConfig:
     gate on the 2-D position innovation); min_hits: matches before a track is reported;
     max_age: frames a track coasts unmatched before it dies; score_threshold: detections below
     are ignored; duplicate_radius_m: detections closer than this to a higher-scored one are
-    duplicates; noises are standard deviations."""
+    duplicates; measure_velocity: the detections' velocities are measurements too (False: the
+    filter estimates velocity from the positions alone); noises are standard deviations."""
 
     gate_m: float = 3.0
     use_mahalanobis: bool = False
@@ -98,6 +99,7 @@ class TrackerConfig:
     velocity_noise_mps: float = 1.5
     size_smoothing: float = 0.3
     yaw_smoothing: float = 0.5
+    measure_velocity: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
@@ -171,7 +173,9 @@ class Tracker:
         if not detections:
             events.append("no_detections")
         F, Q, R = self._F(dt_s), self._Q(dt_s), self._R()
-        H = np.eye(4)
+        H = np.eye(4) if cfg.measure_velocity else np.eye(4)[:2]
+        if not cfg.measure_velocity:
+            R = R[:2, :2]
         predicted = []
         for tr in state.tracks:
             x, P = kf_predict(tr.state, tr.covariance, F, Q)
@@ -198,7 +202,7 @@ class Tracker:
         report_matches = []
         for i, j in matches:
             tr, d = predicted[i], dets[j]
-            z = np.array([d.x, d.y, d.vx, d.vy])
+            z = np.array([d.x, d.y, d.vx, d.vy]) if cfg.measure_velocity else np.array([d.x, d.y])
             x, P = kf_update(tr.state, tr.covariance, z, R, H)
             yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
             a = cfg.size_smoothing

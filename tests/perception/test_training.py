@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from perception.config import baseline_config
-from perception.dataset import ClipDataset, DatasetError, open_dataset, read_manifest, split_episodes
+from perception.dataset import ClipDataset, DatasetError, open_dataset, read_manifest, split_episodes, write_synthetic_dataset
 from perception.evaluate import evaluate, evaluate_checkpoint
 from perception.model import CheckpointError, FlowADModel, load_checkpoint, save_checkpoint
 from perception.train import train
@@ -54,6 +54,19 @@ def test_dataset_clips_and_split(synthetic_dir):
     first = ds[0]  # episode start: history repeats frame 0, poses are stationary
     assert torch.allclose(first["ego_poses"], torch.zeros(5, 3), atol=1e-6)
     assert torch.equal(first["images"][0], first["images"][2])
+
+
+def test_extra_data_is_training_only(synthetic_dir, tmp_path):
+    extra = write_synthetic_dataset(tmp_path / "extra", episodes=2, frames=6, chunk_frames=3, seed=1)
+    base_train, base_val, _ = open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0)
+    train, val, _ = open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(extra,))
+    assert [e.name for e in val.episodes] == [e.name for e in base_val.episodes]  # held-out split unchanged
+    assert len(train) == len(base_train) + 12 and all(extra in c.parents for e in train.episodes[-2:] for c in e.chunks)
+    with pytest.raises(DatasetError, match="main dataset itself"):
+        open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(synthetic_dir,))
+    other_rig = write_synthetic_dataset(tmp_path / "rig", episodes=1, frames=4, chunk_frames=2, height=32, width=64)
+    with pytest.raises(DatasetError, match="camera rig"):
+        open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(other_rig,))
 
 
 def test_dataset_errors_name_the_file(synthetic_dir, tmp_path):

@@ -1,6 +1,7 @@
 """`egoflow collect`: dataset contents, determinism, bad chunks named, resume without duplicates."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,4 +68,15 @@ def test_expert_choice_route_ahead_and_bad_expert(tmp_path):
     # The lane ahead runs forward from about the ego: x grows by about 5 m a point, y stays small.
     assert np.all(np.diff(route[0, :, 0]) > 4.0) and np.abs(route[0, :, 1]).max() < 6.0
     with pytest.raises(ValueError, match="--expert"):
-        run_collect(CollectRequest(("highway",), 1, 0, tmp_path / "bad", max_steps=6, expert="full"), progress=False)
+        run_collect(CollectRequest(("highway",), 1, 0, tmp_path / "bad", max_steps=6, expert="bogus"), progress=False)
+
+
+def test_perception_driven_collect_is_no_imitation_data(tmp_path):
+    # `full` may drive a collection (perception training data in the states it gets itself into);
+    # the learned planner's feature cache refuses it as imitation targets.
+    from pipeline.learned_training import cache_scene_features
+
+    m = run_collect(CollectRequest(("highway",), 1, 0, tmp_path / "full", max_steps=4, expert="full"), progress=False)
+    assert m["expert"] == "full" and m["privileged_expert"] is False and m["episodes"][0]["frames"] == 4
+    with pytest.raises(ValueError, match="not an expert"):
+        cache_scene_features(Path("checkpoints/flowad/model.pt"), tmp_path / "full", "all", progress=False)

@@ -63,6 +63,9 @@ def test_shipped_stack_config_loads(tmp_path):
     assert cfg.idm.cruise_speed_mps > 0
     with pytest.raises(ConfigError, match="idm.speedy"):
         load(StackConfig, "configs/stack/default.toml", ["idm.speedy=1"])
+    assert load(StackConfig, "configs/stack/default.toml", ["perception.forecast_source=tracker"]).perception.forecast_source == "tracker"
+    with pytest.raises((ConfigError, ValueError), match="forecast_source"):
+        load(StackConfig, "configs/stack/default.toml", ["perception.forecast_source=oracle"])
     with pytest.raises(ConfigError, match="config file not found"):
         load(StackConfig, tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"

@@ -99,3 +99,9 @@ def test_detection_conversion_round_trip():
     plain = next(o for o in obstacles if abs(o.x - 50.0) < 1.0)
     assert len(seen.forecasts) == 2 and abs(sum(f.probability for f in seen.forecasts) - 1) < 1e-9
     assert len(plain.forecasts) == 1  # no detection forecast: constant velocity
+    # forecast_source = "tracker": every track gets the Kalman state's constant-velocity forecast.
+    cv = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2, use_perception_forecasts=False)
+    seen_cv = next(o for o in cv if abs(o.x - 10.0) < 1.0)
+    assert len(seen_cv.forecasts) == 1 and seen_cv.forecasts[0].probability == 1.0
+    step = np.diff(seen_cv.forecasts[0].positions, axis=0)
+    assert np.allclose(step, step[0]) and np.allclose(step[0], np.array([seen_cv.vx, seen_cv.vy]) * 0.1)

@@ -72,3 +72,14 @@ def test_mahalanobis_gating_and_forecasts_attached():
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="tracker.gate_m"):
         TrackerConfig(gate_m=0)
+
+
+def test_velocity_from_positions_when_detection_velocity_is_not_measured():
+    # Detections move at 10 m/s but report 0 m/s: measured, the filter is pulled toward the bad
+    # velocity; not measured, it follows the positions.
+    frames = [[_det(1.0 * k, 0.0, vx=0.0)] for k in range(15)]
+    _, measured, _ = _run(frames)
+    _, from_positions, _ = _run(frames, TrackerConfig(measure_velocity=False))
+    (a,), (b,) = Tracker.reported(measured), Tracker.reported(from_positions)
+    assert abs(b.velocity[0] - 10.0) < 1.0 and abs(b.velocity[1]) < 0.5
+    assert abs(a.velocity[0] - 10.0) > abs(b.velocity[0] - 10.0) + 1.0
