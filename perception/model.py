@@ -104,13 +104,20 @@ class FlowADModel(nn.Module):
         """Anchors on a grid: `anchor_grid[0]` rows along x over +-0.9 detection range, and
         `anchor_grid[1]` columns along y over +-anchor_y_range_m (with the default 7 columns over
         +-12 m these sit on the lane centres -12, -8, ..., 12 m around the ego); remaining
-        queries random. Velocity starts at `anchor_speed_mps` forward (traffic drives with the ego)."""
+        queries random; with `anchor_stagger` odd rows sit half a column over (between the lanes).
+        Velocity starts at `anchor_speed_mps` forward (traffic drives with the ego)."""
         m = self.config.model
         gx, gy = m.anchor_grid
         g = torch.Generator().manual_seed(0)
         xs = torch.linspace(-0.9, 0.9, gx) * m.detection_range_m if gx > 1 else torch.zeros(1)
         ys = torch.linspace(-1, 1, gy) * m.anchor_y_range_m if gy > 1 else torch.zeros(1)
-        grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+        grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1)  # (gx, gy, 2)
+        if m.anchor_stagger and gy > 1:
+            half = float(ys[1] - ys[0]) / 2
+            shifted = ys + half
+            shifted = torch.where(shifted > m.anchor_y_range_m, shifted - gy * 2 * half, shifted)  # wrap
+            grid[1::2, :, 1] = shifted
+        grid = grid.reshape(-1, 2)
         extra = m.num_queries - grid.shape[0]
         rnd = (torch.rand(extra, 2, generator=g) * 2 - 1) * torch.tensor([m.detection_range_m, m.anchor_y_range_m])
         xy = torch.cat([grid, rnd])

@@ -64,11 +64,13 @@ def detections_to_world(dets, ego) -> list[Detection]:
 
 
 def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
-                        use_perception_forecasts: bool = True) -> tuple[Obstacle, ...]:
+                        use_perception_forecasts: bool = True, inflation_m: tuple[float, float] = (0.0, 0.0)
+                        ) -> tuple[Obstacle, ...]:
     """Tracks as planner obstacles with their most likely motion modes (renormalised), or a
     constant-velocity forecast for tracks without one (for every track when
     use_perception_forecasts is False). The MPC has a fixed number of forecast slots: six modes
-    per car would leave room for a single car."""
+    per car would leave room for a single car. inflation_m (long, lat) [m] is added to every
+    box's length and width."""
     obstacles = []
     for tr in tracks:
         forecasts = []
@@ -85,7 +87,8 @@ def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int 
             pts = constant_velocity_forecast(tr, horizon_steps, dt_s)
             forecasts.append(Forecast(pts, np.full(horizon_steps, tr.yaw), 1.0, dt_s))
         obstacles.append(
-            Obstacle(tr.track_id, float(tr.position[0]), float(tr.position[1]), tr.yaw, tr.length, tr.width, float(tr.velocity[0]), float(tr.velocity[1]), tuple(forecasts))
+            Obstacle(tr.track_id, float(tr.position[0]), float(tr.position[1]), tr.yaw, tr.length + inflation_m[0],
+                     tr.width + inflation_m[1], float(tr.velocity[0]), float(tr.velocity[1]), tuple(forecasts))
         )
     return tuple(obstacles)
 
@@ -156,7 +159,8 @@ class FullStackAgent(PlannerAgent):
         tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
         pc = self.config.perception
         obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability,
-                                        use_perception_forecasts=pc.forecast_source == "perception")
+                                        use_perception_forecasts=pc.forecast_source == "perception",
+                                        inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m))
         latency["tracker"] = 1e3 * (time.perf_counter() - t1)
         return obstacles
 

@@ -72,6 +72,10 @@ class PerceptionStackConfig:
     # Where the planner's obstacle forecasts come from: "perception" (the motion head's modes,
     # attached to their tracks) or "tracker" (constant velocity from the Kalman state).
     forecast_source: str = "perception"
+    # Added to every perceived obstacle's length / width before planning [m]: room for the
+    # perception's position error, which the MPC's margins (tuned on ground truth) do not have.
+    obstacle_inflation_long_m: float = 0.0
+    obstacle_inflation_lat_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -80,6 +84,8 @@ class PerceptionStackConfig:
             raise ValueError("perception.threads must be >= 1")
         if self.max_forecast_modes < 1:
             raise ValueError("perception.max_forecast_modes must be >= 1")
+        if self.obstacle_inflation_long_m < 0 or self.obstacle_inflation_lat_m < 0:
+            raise ValueError("perception.obstacle_inflation_long_m and perception.obstacle_inflation_lat_m must be >= 0")
         if self.forecast_source not in FORECAST_SOURCES:
             raise ValueError(f"perception.forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {self.forecast_source!r}")
 

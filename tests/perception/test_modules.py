@@ -166,6 +166,21 @@ def test_gru_with_constant_hidden_equals_grucell_and_follows_parameter_changes()
         assert torch.allclose(got, gru(x, h.expand(5, 8)), atol=1e-6)
 
 
+def test_staggered_anchor_rows_sit_between_the_lanes():
+    cfg = PerceptionConfig()
+    plain = FlowADModel(cfg).init_boxes.detach()[:49, :2].reshape(7, 7, 2)
+    assert torch.allclose(plain[:, :, 1], torch.linspace(-12, 12, 7).expand(7, 7), atol=1e-5)  # lane centres
+    stag = FlowADModel(cfg.replace(model=dataclasses.replace(cfg.model, anchor_stagger=True)))
+    y = stag.init_boxes.detach()[:49, 1].reshape(7, 7)
+    assert torch.allclose(y[0::2], plain[0::2, :, 1])
+    # Odd rows: half a column (2 m) over, wrapping at the edge; every lateral offset within
+    # +-12 m is now within 1 m of some anchor column.
+    assert torch.allclose(torch.sort(y[1]).values, torch.tensor([-14.0, -10, -6, -2, 2, 6, 10]), atol=1e-5)
+    cols = torch.cat([y[0], y[1]])
+    grid = torch.linspace(-12, 12, 97)
+    assert float((grid[:, None] - cols[None]).abs().min(1).values.max()) <= 1.0 + 1e-5
+
+
 def test_motion_head_shapes():
     traj, logits = MotionHead(dim=16, modes=6, steps=30)(torch.randn(2, 5, 16), torch.zeros(2, 5, 10))
     assert traj.shape == (2, 5, 6, 30, 2) and logits.shape == (2, 5, 6)

@@ -66,6 +66,8 @@ def test_shipped_stack_config_loads(tmp_path):
     assert load(StackConfig, "configs/stack/default.toml", ["perception.forecast_source=tracker"]).perception.forecast_source == "tracker"
     with pytest.raises((ConfigError, ValueError), match="forecast_source"):
         load(StackConfig, "configs/stack/default.toml", ["perception.forecast_source=oracle"])
+    with pytest.raises((ConfigError, ValueError), match="obstacle_inflation"):
+        load(StackConfig, "configs/stack/default.toml", ["perception.obstacle_inflation_lat_m=-1"])
     with pytest.raises(ConfigError, match="config file not found"):
         load(StackConfig, tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"

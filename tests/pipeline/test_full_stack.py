@@ -103,5 +103,7 @@ def test_detection_conversion_round_trip():
     cv = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2, use_perception_forecasts=False)
     seen_cv = next(o for o in cv if abs(o.x - 10.0) < 1.0)
     assert len(seen_cv.forecasts) == 1 and seen_cv.forecasts[0].probability == 1.0
+    wide = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, inflation_m=(2.0, 1.0))
+    assert [(o.length - b.length, o.width - b.width) for o, b in zip(wide, obstacles)] == [(2.0, 1.0)] * 2
     step = np.diff(seen_cv.forecasts[0].positions, axis=0)
     assert np.allclose(step, step[0]) and np.allclose(step[0], np.array([seen_cv.vx, seen_cv.vy]) * 0.1)
