@@ -54,12 +54,15 @@ class ObjectFlowEnhancement(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, query: torch.Tensor, tokens: torch.Tensor, covered: torch.Tensor) -> torch.Tensor:
+    def forward(self, query: torch.Tensor, tokens: torch.Tensor | None, covered: torch.Tensor,
+                kv: torch.Tensor | None = None) -> torch.Tensor:
+        """kv: this layer's precomputed self.kv(tokens) (B, S, 2C) (inference), else from tokens."""
         B, M, C = query.shape
-        S = tokens.shape[1]
+        kv = self.kv(tokens) if kv is None else kv
+        S = kv.shape[1]
         d = C // self.h
         q = self.q(self.norm(query)).reshape(B, M, self.h, d).transpose(1, 2)  # (B, h, M, d)
-        k, v = self.kv(tokens).reshape(B, S, 2, self.h, d).permute(2, 0, 3, 1, 4)  # (B, h, S, d) each
+        k, v = kv.reshape(B, S, 2, self.h, d).permute(2, 0, 3, 1, 4)  # (B, h, S, d) each
         # Units a query's points do not fall on get a -1e9 logit: exactly zero weight after the
         # softmax, as -inf would give, without NaN rows for queries that cover no unit at all
         # (their output is zeroed below). Fewer tensor ops than masking: this runs per layer.
@@ -161,10 +164,10 @@ class DecoderLayer(nn.Module):
                               cam.reshape(B, T, M, P), w, num_cameras=N, image_size=(H_img, W_img))
         query = query + self.sample_proj(self.norm2(agg))
 
-        if self.enhance is not None and ctx.get("flow_tokens") is not None:
+        if self.enhance is not None and (ctx.get("flow_tokens") is not None or ctx.get("flow_kv") is not None):
             covered = covered_units(uv_sel[:, -1], cam[:, -1], any_valid[:, -1], ctx["col_units"], image_width=W_img,
                                     num_cameras=N, num_units=ctx["num_units"], num_queries=M)
-            query = self.enhance(query, ctx["flow_tokens"], covered)
+            query = self.enhance(query, ctx.get("flow_tokens"), covered, kv=ctx.get("flow_kv"))
 
         query = query + self.ffn(query)
         logit = self.cls(query).squeeze(-1)

@@ -198,7 +198,7 @@ class FlowADModel(nn.Module):
         B, N = cur.feats[0].shape[:2]
         flats_cur = list(cur.flats)
         aux: dict[str, torch.Tensor] = {}
-        flow_tokens, col_units = None, {}
+        flow_tokens, flow_kv, col_units = None, None, {}
         if self.flow_levels:
             tok = cur.tokens  # (B, L, 2, Kh, R, C)
             Lf, R, C = tok.shape[1], tok.shape[4], tok.shape[5]
@@ -234,7 +234,10 @@ class FlowADModel(nn.Module):
                 flats_cur[lvl] = _ring_flat(fused, N)
             summary = tok.mean(dim=4) + sum(p.mean(dim=4) for p in preds)  # (B, L, 2, Kh, C)
             if self.enhancement:
-                flow_tokens = (self.unit_proj(summary.reshape(B, Lf, self.U, C)) + self.unit_embed).reshape(B, -1, C)
+                if torch.is_grad_enabled():
+                    flow_tokens = (self.unit_proj(summary.reshape(B, Lf, self.U, C)) + self.unit_embed).reshape(B, -1, C)
+                else:
+                    flow_kv = self._enhancement_kv(summary.reshape(B, Lf * self.U, C))
                 col_units = {lvl: cur.geoms[lvl].col_unit for lvl in self.flow_levels}
 
         planning = self._planning_context(cur, flats_cur, summary if self.flow_levels else None)
@@ -260,6 +263,7 @@ class FlowADModel(nn.Module):
             "proj": intr @ extr[..., :3, :],
             "image_size": (m.image_height, m.image_width),
             "flow_tokens": flow_tokens,
+            "flow_kv": None,
             "col_units": col_units,
             "num_units": self.U,
         }
@@ -268,7 +272,9 @@ class FlowADModel(nn.Module):
         box = self.init_boxes[None].expand(B, -1, -1)
         query = self.query_embed[None] + self.ego_embed(_ego_velocity(poses, ts) / 10.0)[:, None]
         logits, boxes = [], []
-        for layer in self.layers:
+        for i, layer in enumerate(self.layers):
+            if flow_kv is not None:
+                ctx["flow_kv"] = flow_kv[i]
             pos = self.pos_mlp(self._normalise(box))
             query, logit, box = layer(query, pos, box, ctx)
             logits.append(logit)
@@ -277,6 +283,28 @@ class FlowADModel(nn.Module):
         planning.update(agent_queries=query, agent_boxes=self._normalise(box), agent_logits=logits[-1].detach())
         return {"logits": torch.stack(logits), "boxes": torch.stack(boxes), "motion": traj,
                 "mode_logits": mode_logits, "aux": aux, "planning": planning}
+
+    def _enhancement_kv(self, summary: torch.Tensor) -> list[torch.Tensor]:
+        """Inference: every decoder layer's object-enhancement keys/values of the flow tokens at
+        once. The tokens are unit_proj(summary) + unit_embed and each layer maps them by its own
+        kv linear, so the composition is one linear map of the summary (B, L U, C) plus a
+        per-unit constant, folded once and cached until a parameter changes (one matrix product
+        per frame instead of 1 + layers). Returns per layer (B, L U, 2C)."""
+        kvs = [layer.enhance.kv for layer in self.layers]
+        watched = (self.unit_proj.weight, self.unit_proj.bias, self.unit_embed) + tuple(
+            p for lin in kvs for p in (lin.weight, lin.bias))
+        version = tuple((p._version, p.data_ptr()) for p in watched)
+        hit = self.__dict__.get("_enh_kv_cache")
+        if hit is None or hit[0] != version:
+            with torch.no_grad():
+                w_kv = torch.cat([lin.weight for lin in kvs])  # (layers 2C, C)
+                b_kv = torch.cat([lin.bias for lin in kvs])
+                w = w_kv @ self.unit_proj.weight  # (layers 2C, C)
+                const = (self.unit_embed + self.unit_proj.bias) @ w_kv.t() + b_kv  # (L, U, layers 2C)
+            hit = (version, w, const.reshape(-1, w.shape[0]))
+            self.__dict__["_enh_kv_cache"] = hit
+        _, w, const = hit
+        return list((F.linear(summary, w) + const).chunk(len(kvs), dim=-1))
 
     def _planning_context(self, cur: FrameState, flats_cur: list[torch.Tensor], summary: torch.Tensor | None) -> dict[str, Any]:
         """Scene features a learned ego planner reads (region-level enhancement, paper 3.3).

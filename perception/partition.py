@@ -43,6 +43,10 @@ class PartitionGeometry:
     widths [columns]; sample_pos: (B, 2, Kh, P) float column centres sampled by each unit;
     col_index: (B, W) long index of each ring column into the flattened (2, Kh, P) unit columns;
     col_unit: (B, W) long unit id (half * Kh + k) covering each column, -1 where none does.
+    Derived once here for `extract_units` / the scatters (they run every frame on a memoised
+    geometry): sample_i0 / sample_i1 (B, 2 Kh P) long ring columns either side of each sample,
+    sample_frac (B, 2 Kh P) float weight of i1, whole_columns (all fractions 0: a plain gather),
+    col_covered (B, W) float 1 where a unit covers the column.
     """
 
     boundary: torch.Tensor
@@ -51,6 +55,11 @@ class PartitionGeometry:
     sample_pos: torch.Tensor
     col_index: torch.Tensor
     col_unit: torch.Tensor
+    sample_i0: torch.Tensor
+    sample_i1: torch.Tensor
+    sample_frac: torch.Tensor
+    whole_columns: bool
+    col_covered: torch.Tensor
 
 
 def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_right: torch.Tensor, *,
@@ -85,7 +94,13 @@ def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_rig
     unit = torch.where(use_r, Kh + k_r, k_l).long()
     col_unit = torch.where(covered, unit, torch.full_like(unit, -1))
     col_index = torch.where(covered, col_index, torch.zeros_like(col_index))
-    return PartitionGeometry(boundary.long(), size_left.long(), size_right.long(), sample_pos, col_index, col_unit)
+    x = sample_pos.reshape(sample_pos.shape[0], -1) - 0.5  # (B, S) in column-index space
+    x0 = torch.floor(x)
+    frac = x - x0
+    i0 = torch.remainder(x0.long(), W)
+    return PartitionGeometry(boundary.long(), size_left.long(), size_right.long(), sample_pos, col_index, col_unit,
+                             i0, torch.remainder(i0 + 1, W), frac, bool((frac == 0).all()),
+                             (col_unit >= 0).to(torch.float32))
 
 
 def extract_units(ring: torch.Tensor, geom: PartitionGeometry) -> torch.Tensor:
@@ -95,18 +110,13 @@ def extract_units(ring: torch.Tensor, geom: PartitionGeometry) -> torch.Tensor:
     """
     B, C, h, W = ring.shape
     _, _, Kh, P = geom.sample_pos.shape
-    x = geom.sample_pos.reshape(B, -1) - 0.5  # (B, S) in column-index space
-    x0 = torch.floor(x)
-    frac = (x - x0).to(ring.dtype)
-    i0 = torch.remainder(x0.long(), W)
-    S = x.shape[1]
-    if bool((frac == 0).all()):  # unit columns are whole ring columns: a plain gather
-        out = torch.gather(ring, 3, i0[:, None, None, :].expand(B, C, h, S))
+    S = geom.sample_i0.shape[1]
+    g0 = torch.gather(ring, 3, geom.sample_i0[:, None, None, :].expand(B, C, h, S))
+    if geom.whole_columns:  # unit columns are whole ring columns: a plain gather
+        out = g0
     else:
-        i1 = torch.remainder(i0 + 1, W)
-        g0 = torch.gather(ring, 3, i0[:, None, None, :].expand(B, C, h, S))
-        g1 = torch.gather(ring, 3, i1[:, None, None, :].expand(B, C, h, S))
-        out = g0 + (g1 - g0) * frac[:, None, None, :]
+        g1 = torch.gather(ring, 3, geom.sample_i1[:, None, None, :].expand(B, C, h, S))
+        out = torch.lerp(g0, g1, geom.sample_frac.to(ring.dtype)[:, None, None, :])
     return out.reshape(B, C, h, 2, Kh, P)
 
 
@@ -120,8 +130,7 @@ def scatter_units(units: torch.Tensor, geom: PartitionGeometry, fallback: torch.
     W = geom.col_index.shape[1]
     flat = units.reshape(B, C, h, -1)
     out = torch.gather(flat, 3, geom.col_index[:, None, None, :].expand(B, C, h, W))
-    covered = (geom.col_unit >= 0)[:, None, None, :]
-    return torch.where(covered, out, fallback)
+    return torch.lerp(fallback, out, geom.col_covered.to(out.dtype)[:, None, None, :])
 
 
 def scatter_tokens(tokens: torch.Tensor, geom: PartitionGeometry, h: int) -> torch.Tensor:
@@ -132,9 +141,9 @@ def scatter_tokens(tokens: torch.Tensor, geom: PartitionGeometry, h: int) -> tor
     t = tokens.permute(0, 4, 3, 1, 2).reshape(B, C, R, two * Kh)  # (B, C, R, U)
     unit = geom.col_unit.clamp_min(0)
     out = torch.gather(t, 3, unit[:, None, None, :].expand(B, C, R, W))  # (B, C, R, W)
-    rows = torch.div(torch.arange(h) * R, h, rounding_mode="floor")
-    out = out.index_select(2, rows)
-    return out * (geom.col_unit >= 0)[:, None, None, :].to(out.dtype)
+    if h != R:
+        out = out.index_select(2, torch.div(torch.arange(h) * R, h, rounding_mode="floor"))
+    return out * geom.col_covered.to(out.dtype)[:, None, None, :]
 
 
 def units_to_ring_order(units: torch.Tensor) -> torch.Tensor:
@@ -148,6 +157,13 @@ def units_from_ring_order(seq: torch.Tensor) -> torch.Tensor:
     return torch.stack([seq[:, :, :, :Kh].flip(3), seq[:, :, :, Kh:]], dim=3)
 
 
+# Up to this many keys, attention is computed by broadcasting instead of batched matrix products:
+# for the aggregation windows (3 columns) and the spatial flow's row pairs it is 2.4x faster on
+# this CPU (measured 124 vs 302 us for 48 sequences of 3 tokens), while for longer sequences
+# (the decoder's 49 queries, the temporal flow's 48 units) the matrix products win.
+BROADCAST_MAX_KEYS = 8
+
+
 def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> torch.Tensor:
     """Plain multi-head scaled dot-product attention on (S, Lq, D), (S, Lk, D) -> (S, Lq, D).
 
@@ -155,6 +171,11 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> 
     many tiny sequences here (3-24 tokens)."""
     S, Lq, D = q.shape
     d = D // heads
+    Lk = k.shape[1]
+    if Lk <= BROADCAST_MAX_KEYS:
+        logits = (q.reshape(S, Lq, 1, heads, d) * k.reshape(S, 1, Lk, heads, d)).sum(-1) * (d ** -0.5)  # (S, Lq, Lk, h)
+        w = torch.softmax(logits, dim=2)
+        return (w.unsqueeze(-1) * v.reshape(S, 1, Lk, heads, d)).sum(2).reshape(S, Lq, D)
     qh = q.reshape(S, Lq, heads, d).transpose(1, 2)
     kh = k.reshape(S, -1, heads, d).transpose(1, 2)
     vh = v.reshape(S, -1, heads, d).transpose(1, 2)
