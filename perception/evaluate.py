@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from perception.dataset import ClipDataset, read_manifest, split_episodes
 from perception.inference import FlowADPerception, fixed_partition_like
-from perception.metrics import FrameDetections, detection_metrics, motion_metrics
+from perception.metrics import FrameDetections, detection_metrics, lateral_column_bias, motion_metrics
 from perception.model import FlowADModel, load_checkpoint
 
 
@@ -74,7 +74,11 @@ def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", se
                                  max_frames_per_episode=max_frames_per_episode, progress=progress, feedback=feedback)
     det = detection_metrics(frames, max_range_m)
     mot = motion_metrics(frames, max_range_m)
-    return {"detection": det, "motion": mot,
+    m = model.config.model
+    diagnostics = {}
+    if m.anchor_grid[1] > 1:  # lateral spacing of the anchor columns [m]
+        diagnostics["lateral_column_bias"] = lateral_column_bias(frames, 2 * m.anchor_y_range_m / (m.anchor_grid[1] - 1))
+    return {"detection": det, "motion": mot, "diagnostics": diagnostics,
             "per_scenario": per_scenario_metrics(frames, episodes, max_range_m, max_frames_per_episode),
             "eval": {"split": split, "episodes": [e.name for e in episodes], "frames": len(frames),
                      "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed, "feedback": feedback}}

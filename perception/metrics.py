@@ -22,6 +22,7 @@ error exceeds 2 m.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -205,3 +206,37 @@ def _filter(fr: FrameDetections, max_range_m: float) -> FrameDetections:
         None if fr.gt_future is None else fr.gt_future[kg],
         None if fr.gt_future_mask is None else fr.gt_future_mask[kg],
     )
+
+
+def lateral_column_bias(frames: list[FrameDetections], column_spacing_m: float, *, score_threshold: float = 0.3,
+                        max_abs_x_m: float = 25.0, max_abs_y_m: float = 10.0, match_radius_m: float = 4.0,
+                        between_m: float = 1.0) -> dict[str, Any]:
+    """Do detections snap to the anchor columns (lateral offsets k * column_spacing_m in the ego
+    frame)? For each ground-truth box with |x| < max_abs_x_m and |y| < max_abs_y_m, the nearest
+    detection (score >= score_threshold) within match_radius_m [m]. Returns {matched,
+    gt_offset_mean_m, pred_offset_mean_m (mean distance to the nearest column), between_columns /
+    on_columns: {n, lateral_error_m}} where a truth more than between_m from every column is
+    'between' (the ego mid lane change). A detector that snaps has pred_offset << gt_offset and a
+    large lateral error between the columns. A diagnostic, not a metrics.md metric."""
+    gt_y, pred_y = [], []
+    for f in frames:
+        keep = f.pred_scores >= score_threshold
+        pred = f.pred_boxes[keep]
+        if not len(pred) or not len(f.gt_boxes):
+            continue
+        near = (np.abs(f.gt_boxes[:, 0]) < max_abs_x_m) & (np.abs(f.gt_boxes[:, 1]) < max_abs_y_m)
+        for g in f.gt_boxes[near]:
+            d = np.hypot(pred[:, 0] - g[0], pred[:, 1] - g[1])
+            j = int(np.argmin(d))
+            if d[j] < match_radius_m:
+                gt_y.append(g[1])
+                pred_y.append(pred[j, 1])
+    gt_y, pred_y = np.asarray(gt_y, float), np.asarray(pred_y, float)
+    off = lambda y: np.abs((y + column_spacing_m / 2) % column_spacing_m - column_spacing_m / 2)
+    between = off(gt_y) > between_m
+    err = np.abs(pred_y - gt_y)
+    part = lambda m: {"n": int(m.sum()), "lateral_error_m": float(err[m].mean()) if m.any() else float("nan")}
+    return {"matched": int(len(gt_y)), "column_spacing_m": column_spacing_m,
+            "gt_offset_mean_m": float(off(gt_y).mean()) if len(gt_y) else float("nan"),
+            "pred_offset_mean_m": float(off(pred_y).mean()) if len(gt_y) else float("nan"),
+            "between_columns": part(between), "on_columns": part(~between)}

@@ -99,3 +99,20 @@ def test_min_ade_fde_and_miss_rate():
     mm = motion_metrics([fr])
     assert mm["minADE"] == pytest.approx(2.0) and mm["minFDE"] == pytest.approx(2.0)
     assert mm["MR"] == pytest.approx(0.5)  # second object: best final error 3 m > 2 m
+
+
+def test_lateral_column_bias_detects_snapping_to_anchor_columns():
+    from perception.metrics import lateral_column_bias
+
+    def box(x, y):
+        return [x, y, 0.75, 5, 2, 1.5, 0, 0, 0]
+
+    gt = np.array([box(10, 2.0), box(15, -4.0), box(40, 1.0)])  # mid-lane, on a column, too far ahead
+    snapped = FrameDetections(np.array([box(10.5, 4.0), box(15, -4.2), box(40, 1.0)]), np.array([0.9, 0.9, 0.9]), gt)
+    res = lateral_column_bias([snapped], 4.0)
+    assert res["matched"] == 2  # the car 40 m ahead is outside |x| < 25 m
+    assert res["gt_offset_mean_m"] == pytest.approx(1.0) and res["pred_offset_mean_m"] == pytest.approx(0.1)
+    assert res["between_columns"] == {"n": 1, "lateral_error_m": pytest.approx(2.0)}
+    assert res["on_columns"] == {"n": 1, "lateral_error_m": pytest.approx(0.2)}
+    low = FrameDetections(snapped.pred_boxes, np.array([0.1, 0.1, 0.1]), gt)  # below the score threshold
+    assert lateral_column_bias([low], 4.0)["matched"] == 0
