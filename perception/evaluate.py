@@ -74,20 +74,29 @@ def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", se
                                  max_frames_per_episode=max_frames_per_episode, progress=progress, feedback=feedback)
     det = detection_metrics(frames, max_range_m)
     mot = motion_metrics(frames, max_range_m)
-    m = model.config.model
-    diagnostics = {}
-    if m.anchor_grid[1] > 1:  # lateral spacing of the anchor columns [m]
-        diagnostics["lateral_column_bias"] = lateral_column_bias(frames, 2 * m.anchor_y_range_m / (m.anchor_grid[1] - 1))
-    return {"detection": det, "motion": mot, "diagnostics": diagnostics,
-            "per_scenario": per_scenario_metrics(frames, episodes, max_range_m, max_frames_per_episode),
+    spacing = _anchor_column_spacing(model)
+    return {"detection": det, "motion": mot, "diagnostics": _diagnostics(frames, spacing),
+            "per_scenario": per_scenario_metrics(frames, episodes, max_range_m, max_frames_per_episode,
+                                                 column_spacing_m=spacing),
             "eval": {"split": split, "episodes": [e.name for e in episodes], "frames": len(frames),
                      "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed, "feedback": feedback}}
 
 
+def _anchor_column_spacing(model: FlowADModel) -> float | None:
+    """Lateral spacing of the detector's anchor columns [m] (None with a single column)."""
+    m = model.config.model
+    return 2 * m.anchor_y_range_m / (m.anchor_grid[1] - 1) if m.anchor_grid[1] > 1 else None
+
+
+def _diagnostics(frames: list[FrameDetections], column_spacing_m: float | None) -> dict[str, Any]:
+    return {} if column_spacing_m is None else {"lateral_column_bias": lateral_column_bias(frames, column_spacing_m)}
+
+
 def per_scenario_metrics(frames: list[FrameDetections], episodes, max_range_m: float,
-                         max_frames_per_episode: int | None = None) -> dict[str, Any]:
+                         max_frames_per_episode: int | None = None, *,
+                         column_spacing_m: float | None = None) -> dict[str, Any]:
     """Detection and motion metrics over each scenario's episodes alone (frames in episode order,
-    as collect_predictions returns them): {scenario: {detection, motion, frames, episodes}}.
+    as collect_predictions returns them): {scenario: {detection, motion, diagnostics, frames, episodes}}.
     The held-out split mixes scenarios; targets such as "on held-out highway episodes" read here."""
     groups: dict[str, list[FrameDetections]] = {}
     names: dict[str, list[str]] = {}
@@ -100,7 +109,8 @@ def per_scenario_metrics(frames: list[FrameDetections], episodes, max_range_m: f
     if i != len(frames):
         raise ValueError(f"per-scenario split: {len(frames)} frames for episodes totalling {i}")
     return {sc: {"detection": detection_metrics(fr, max_range_m), "motion": motion_metrics(fr, max_range_m),
-                 "frames": len(fr), "episodes": names[sc]} for sc, fr in sorted(groups.items())}
+                 "diagnostics": _diagnostics(fr, column_spacing_m), "frames": len(fr), "episodes": names[sc]}
+            for sc, fr in sorted(groups.items())}
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, out_dir: str | Path | None = None, *,
