@@ -75,7 +75,7 @@ def _toggle(spec: str) -> tuple[str, PerceptionConfig]:
 
 def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: int, steps: int, threads: int,
                     progress: bool, extra_data: tuple[Path, ...] = ()) -> dict[str, Any]:
-    from perception.train import train
+    from perception.train import _normalised_config, train
 
     summary_path = run_dir / "train_summary.json"
     model_path = run_dir / "model.pt"
@@ -84,7 +84,7 @@ def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: 
         blob = torch.load(model_path, map_location="cpu", weights_only=False)
         same_data = (_same_path(summary.get("data_dir"), data_dir)
                      and [Path(d).resolve() for d in summary.get("extra_data", [])] == [Path(d).resolve() for d in extra_data])
-        if summary.get("steps") == steps and summary.get("seed") == seed and blob.get("config") == cfg.to_dict() \
+        if summary.get("steps") == steps and summary.get("seed") == seed and _normalised_config(blob.get("config")) == cfg.to_dict() \
                 and same_data:
             summary["reused"] = True
             return summary

@@ -46,9 +46,10 @@ class ModelConfig:
     anchor_speed_mps: float = 20.0  # initial anchor velocity along x (ego frame, absolute) [m/s]
     # Every other anchor row shifted by half a column (wrapping at the edge). With columns on the
     # lane centres only, the detector reports cars between lanes (the ego mid lane change) on a
-    # lane centre: 1.5 m lateral error on held-out highway frames, 0.3 m for lane-centred cars.
-    # Staggered (measured, same data and steps): 1.16 m between lanes but 0.57 m lane-centred and
-    # worse within 10 m, and `full` collided more (0.51 vs 0.38). Off by default.
+    # lane centre: 1.5 m lateral error on held-out highway / highway-dense frames, 0.3 m for
+    # lane-centred cars (model trained with data/dagger). Staggered, same data and steps: 1.16 m
+    # between lanes but 0.57 m lane-centred and worse within 10 m, and `full` collided more
+    # (0.51 vs 0.38). Off by default.
     anchor_stagger: bool = False
 
     def validate(self) -> None:

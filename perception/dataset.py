@@ -168,12 +168,18 @@ def open_dataset(data_dir: str | Path, num_frames: int, *, val_fraction: float, 
     if not episodes:
         raise DatasetError(f"manifest {Path(data_dir) / 'manifest.json'} lists no episodes")
     train, val = split_episodes(episodes, val_fraction, seed)
+    held_out = {(e.scenario, e.seed) for e in val}
+    seen = {Path(data_dir).resolve()}
     for extra in extra_dirs:
+        if Path(extra).resolve() in seen:
+            raise DatasetError(f"{extra}: is the main dataset or listed twice (its episodes would count twice, or held-out ones leak into training)")
+        seen.add(Path(extra).resolve())
         extra_manifest, extra_episodes = read_manifest(extra)
         if extra_manifest.get("camera") != manifest.get("camera"):
             raise DatasetError(f"{extra}: recorded with another camera rig than {data_dir} (manifest 'camera' differs)")
-        if Path(extra).resolve() == Path(data_dir).resolve():
-            raise DatasetError(f"{extra}: is the main dataset itself (its held-out episodes would leak into training)")
+        leaks = sorted(e.name for e in extra_episodes if (e.scenario, e.seed) in held_out)
+        if leaks:
+            raise DatasetError(f"{extra}: replays held-out traffic of {data_dir} (same scenario and seed): {', '.join(leaks[:5])}")
         train = train + extra_episodes
     return ClipDataset(train, num_frames), ClipDataset(val, num_frames), manifest
 

@@ -74,27 +74,31 @@ def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", se
                                  max_frames_per_episode=max_frames_per_episode, progress=progress, feedback=feedback)
     det = detection_metrics(frames, max_range_m)
     mot = motion_metrics(frames, max_range_m)
-    spacing = _anchor_column_spacing(model)
-    return {"detection": det, "motion": mot, "diagnostics": _diagnostics(frames, spacing),
+    columns = _anchor_columns(model)
+    return {"detection": det, "motion": mot, "diagnostics": _diagnostics(frames, columns),
             "per_scenario": per_scenario_metrics(frames, episodes, max_range_m, max_frames_per_episode,
-                                                 column_spacing_m=spacing),
+                                                 anchor_columns=columns),
             "eval": {"split": split, "episodes": [e.name for e in episodes], "frames": len(frames),
                      "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed, "feedback": feedback}}
 
 
-def _anchor_column_spacing(model: FlowADModel) -> float | None:
-    """Lateral spacing of the detector's anchor columns [m] (None with a single column)."""
+def _anchor_columns(model: FlowADModel) -> tuple[float, float] | None:
+    """(spacing, origin) [m] of the detector's anchor columns: linspace(-anchor_y_range_m,
+    anchor_y_range_m, anchor_grid[1]) as FlowADModel._initial_boxes lays them out (the even rows
+    when staggered); None with a single column."""
     m = model.config.model
-    return 2 * m.anchor_y_range_m / (m.anchor_grid[1] - 1) if m.anchor_grid[1] > 1 else None
+    return (2 * m.anchor_y_range_m / (m.anchor_grid[1] - 1), -m.anchor_y_range_m) if m.anchor_grid[1] > 1 else None
 
 
-def _diagnostics(frames: list[FrameDetections], column_spacing_m: float | None) -> dict[str, Any]:
-    return {} if column_spacing_m is None else {"lateral_column_bias": lateral_column_bias(frames, column_spacing_m)}
+def _diagnostics(frames: list[FrameDetections], columns: tuple[float, float] | None) -> dict[str, Any]:
+    if columns is None:
+        return {}
+    return {"lateral_column_bias": lateral_column_bias(frames, columns[0], column_origin_m=columns[1])}
 
 
 def per_scenario_metrics(frames: list[FrameDetections], episodes, max_range_m: float,
                          max_frames_per_episode: int | None = None, *,
-                         column_spacing_m: float | None = None) -> dict[str, Any]:
+                         anchor_columns: tuple[float, float] | None = None) -> dict[str, Any]:
     """Detection and motion metrics over each scenario's episodes alone (frames in episode order,
     as collect_predictions returns them): {scenario: {detection, motion, diagnostics, frames, episodes}}.
     The held-out split mixes scenarios; targets such as "on held-out highway episodes" read here."""
@@ -109,7 +113,7 @@ def per_scenario_metrics(frames: list[FrameDetections], episodes, max_range_m: f
     if i != len(frames):
         raise ValueError(f"per-scenario split: {len(frames)} frames for episodes totalling {i}")
     return {sc: {"detection": detection_metrics(fr, max_range_m), "motion": motion_metrics(fr, max_range_m),
-                 "diagnostics": _diagnostics(fr, column_spacing_m), "frames": len(fr), "episodes": names[sc]}
+                 "diagnostics": _diagnostics(fr, anchor_columns), "frames": len(fr), "episodes": names[sc]}
             for sc, fr in sorted(groups.items())}
 
 

@@ -84,7 +84,7 @@ def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, col_
     masks = []
     for _, cu in sorted(col_units.items()):
         w = cu.shape[1] // num_cameras
-        col = torch.floor(uv[..., 0] * (w / image_width)).long().clamp_(0, w - 1) + cam * w  # ring column
+        col = torch.floor(uv[..., 0] * w / image_width).long().clamp_(0, w - 1) + cam * w  # ring column
         unit = torch.gather(cu, 1, col).masked_fill_(~valid, -1)  # (B, M P), -1: no unit
         masks.append((unit.view(B, num_queries, -1, 1) == ids).any(2))
     return masks[0] if len(masks) == 1 else torch.cat(masks, dim=-1)

@@ -208,11 +208,12 @@ def _filter(fr: FrameDetections, max_range_m: float) -> FrameDetections:
     )
 
 
-def lateral_column_bias(frames: list[FrameDetections], column_spacing_m: float, *, score_threshold: float = 0.3,
+def lateral_column_bias(frames: list[FrameDetections], column_spacing_m: float, *, column_origin_m: float = 0.0,
+                        score_threshold: float = 0.3,
                         max_abs_x_m: float = 25.0, max_abs_y_m: float = 10.0, match_radius_m: float = 4.0,
                         between_m: float = 1.0) -> dict[str, Any]:
-    """Do detections snap to the anchor columns (lateral offsets k * column_spacing_m in the ego
-    frame)? For each ground-truth box with |x| < max_abs_x_m and |y| < max_abs_y_m, the nearest
+    """Do detections snap to the anchor columns (lateral offsets column_origin_m + k *
+    column_spacing_m in the ego frame)? For each ground-truth box with |x| < max_abs_x_m and |y| < max_abs_y_m, the nearest
     detection (score >= score_threshold) within match_radius_m [m]. Returns {matched,
     gt_offset_mean_m, pred_offset_mean_m (mean distance to the nearest column), between_columns /
     on_columns: {n, lateral_error_m}} where a truth more than between_m from every column is
@@ -232,11 +233,12 @@ def lateral_column_bias(frames: list[FrameDetections], column_spacing_m: float, 
                 gt_y.append(g[1])
                 pred_y.append(pred[j, 1])
     gt_y, pred_y = np.asarray(gt_y, float), np.asarray(pred_y, float)
-    off = lambda y: np.abs((y + column_spacing_m / 2) % column_spacing_m - column_spacing_m / 2)
+    half = column_spacing_m / 2
+    off = lambda y: np.abs((y - column_origin_m + half) % column_spacing_m - half)
     between = off(gt_y) > between_m
     err = np.abs(pred_y - gt_y)
-    part = lambda m: {"n": int(m.sum()), "lateral_error_m": float(err[m].mean()) if m.any() else float("nan")}
-    return {"matched": int(len(gt_y)), "column_spacing_m": column_spacing_m,
-            "gt_offset_mean_m": float(off(gt_y).mean()) if len(gt_y) else float("nan"),
-            "pred_offset_mean_m": float(off(pred_y).mean()) if len(gt_y) else float("nan"),
+    mean = lambda v: float(v.mean()) if len(v) else None  # None, not NaN: metrics.json stays valid JSON
+    part = lambda m: {"n": int(m.sum()), "lateral_error_m": mean(err[m])}
+    return {"matched": int(len(gt_y)), "column_spacing_m": column_spacing_m, "column_origin_m": column_origin_m,
+            "gt_offset_mean_m": mean(off(gt_y)), "pred_offset_mean_m": mean(off(pred_y)),
             "between_columns": part(between), "on_columns": part(~between)}

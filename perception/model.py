@@ -104,7 +104,8 @@ class FlowADModel(nn.Module):
         """Anchors on a grid: `anchor_grid[0]` rows along x over +-0.9 detection range, and
         `anchor_grid[1]` columns along y over +-anchor_y_range_m (with the default 7 columns over
         +-12 m these sit on the lane centres -12, -8, ..., 12 m around the ego); remaining
-        queries random; with `anchor_stagger` odd rows sit half a column over (between the lanes).
+        queries random; with `anchor_stagger` odd rows sit half a column to the left (between the
+        lanes, from -range - half a column to range - half a column).
         Velocity starts at `anchor_speed_mps` forward (traffic drives with the ego)."""
         m = self.config.model
         gx, gy = m.anchor_grid
@@ -113,10 +114,8 @@ class FlowADModel(nn.Module):
         ys = torch.linspace(-1, 1, gy) * m.anchor_y_range_m if gy > 1 else torch.zeros(1)
         grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1)  # (gx, gy, 2)
         if m.anchor_stagger and gy > 1:
-            half = float(ys[1] - ys[0]) / 2
-            shifted = ys + half
-            shifted = torch.where(shifted > m.anchor_y_range_m, shifted - gy * 2 * half, shifted)  # wrap
-            grid[1::2, :, 1] = shifted
+            # Odd rows half a column to the left: -range - half .. range - half.
+            grid[1::2, :, 1] = ys - float(ys[1] - ys[0]) / 2
         grid = grid.reshape(-1, 2)
         extra = m.num_queries - grid.shape[0]
         rnd = (torch.rand(extra, 2, generator=g) * 2 - 1) * torch.tensor([m.detection_range_m, m.anchor_y_range_m])
@@ -324,7 +323,7 @@ class FlowADModel(nn.Module):
             units = summary.reshape(B, summary.shape[1], self.U, C)[:, i]  # (B, U, C)
             col_unit = cur.geoms[lvl].col_unit  # (B, W)
             gathered = torch.gather(units, 1, col_unit.clamp_min(0)[..., None].expand(B, col_unit.shape[1], C))
-            region_flow = gathered * (col_unit >= 0)[..., None].to(gathered.dtype)
+            region_flow = gathered * cur.geoms[lvl].col_weight[..., None].to(gathered.dtype)
         return {"regions": regions, "region_flow": region_flow}
 
     def _normalise(self, box: torch.Tensor) -> torch.Tensor:

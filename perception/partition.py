@@ -46,7 +46,7 @@ class PartitionGeometry:
     Derived once here for `extract_units` / the scatters (they run every frame on a memoised
     geometry): sample_i0 / sample_i1 (B, 2 Kh P) long ring columns either side of each sample,
     sample_frac (B, 2 Kh P) float weight of i1, whole_columns (all fractions 0: a plain gather),
-    col_covered (B, W) float 1 where a unit covers the column.
+    col_covered (B, W) bool where a unit covers the column, col_weight the same as float.
     """
 
     boundary: torch.Tensor
@@ -60,6 +60,7 @@ class PartitionGeometry:
     sample_frac: torch.Tensor
     whole_columns: bool
     col_covered: torch.Tensor
+    col_weight: torch.Tensor
 
 
 def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_right: torch.Tensor, *,
@@ -99,8 +100,8 @@ def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_rig
     frac = x - x0
     i0 = torch.remainder(x0.long(), W)
     return PartitionGeometry(boundary.long(), size_left.long(), size_right.long(), sample_pos, col_index, col_unit,
-                             i0, torch.remainder(i0 + 1, W), frac, bool((frac == 0).all()),
-                             (col_unit >= 0).to(torch.float32))
+                             i0, torch.remainder(i0 + 1, W), frac, bool((frac == 0).all()), covered,
+                             covered.to(torch.float32))
 
 
 def extract_units(ring: torch.Tensor, geom: PartitionGeometry) -> torch.Tensor:
@@ -130,7 +131,7 @@ def scatter_units(units: torch.Tensor, geom: PartitionGeometry, fallback: torch.
     W = geom.col_index.shape[1]
     flat = units.reshape(B, C, h, -1)
     out = torch.gather(flat, 3, geom.col_index[:, None, None, :].expand(B, C, h, W))
-    return torch.lerp(fallback, out, geom.col_covered.to(out.dtype)[:, None, None, :])
+    return torch.where(geom.col_covered[:, None, None, :], out, fallback)
 
 
 def scatter_tokens(tokens: torch.Tensor, geom: PartitionGeometry, h: int) -> torch.Tensor:
@@ -143,7 +144,7 @@ def scatter_tokens(tokens: torch.Tensor, geom: PartitionGeometry, h: int) -> tor
     out = torch.gather(t, 3, unit[:, None, None, :].expand(B, C, R, W))  # (B, C, R, W)
     if h != R:
         out = out.index_select(2, torch.div(torch.arange(h) * R, h, rounding_mode="floor"))
-    return out * geom.col_covered.to(out.dtype)[:, None, None, :]
+    return out * geom.col_weight.to(out.dtype)[:, None, None, :]
 
 
 def units_to_ring_order(units: torch.Tensor) -> torch.Tensor:

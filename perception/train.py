@@ -25,7 +25,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from perception.config import PerceptionConfig, load_config
+from perception.config import ConfigError, PerceptionConfig, config_from_dict, load_config
 from perception.dataset import open_dataset
 from perception.model import CheckpointError, FlowADModel, count_parameters, save_checkpoint
 
@@ -90,6 +90,14 @@ def train(data_dir: str | Path, config: PerceptionConfig, out_dir: str | Path, e
         torch.set_flush_denormal(False)
 
 
+def _normalised_config(raw: Any) -> Any:
+    """A stored config dict with the current defaults filled in (keys added since it was written)."""
+    try:
+        return config_from_dict(raw).to_dict()
+    except (ConfigError, TypeError, AttributeError):
+        return raw  # unreadable: compared as stored, so it is refused
+
+
 def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resume, progress, command,
            extra_data=()) -> dict[str, Any]:
     torch.set_num_threads(threads)
@@ -107,6 +115,8 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
     steps_per_epoch = len(loader)
     total = epochs * steps_per_epoch if max_steps is None else min(max_steps, epochs * steps_per_epoch)
 
+    # What the run trains on: resuming on other data would mix two runs under one summary.
+    data_identity = {"data_dir": str(Path(data_dir).resolve()), "extra_data": [str(Path(d).resolve()) for d in extra_data]}
     model = FlowADModel(config)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, total, tc.warmup_steps))
@@ -114,8 +124,10 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
     state_path = out / "last.pt"
     if resume and state_path.is_file():
         blob = torch.load(state_path, map_location="cpu", weights_only=False)
-        if blob.get("config") != config.to_dict():
+        if _normalised_config(blob.get("config")) != config.to_dict():
             raise CheckpointError(f"{state_path} was written with a different config; use a new --out or the same config")
+        if blob.get("data") is not None and blob["data"] != data_identity:
+            raise CheckpointError(f"{state_path} was trained on other data ({blob['data']}); use a new --out or the same data")
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         sched.load_state_dict(blob["scheduler"])
@@ -131,7 +143,7 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
 
     def save_state(epoch: int) -> None:
         tmp = state_path.with_suffix(".tmp")
-        torch.save({"config": config.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+        torch.save({"config": config.to_dict(), "data": data_identity, "model": model.state_dict(), "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "step": step, "epoch": epoch, "loader_rng": gen.get_state(),
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(state_path)

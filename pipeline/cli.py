@@ -23,6 +23,13 @@ def _scenario_list(text: str) -> tuple[str, ...]:
     return names
 
 
+def _require_datasets(data: Path, extra: tuple[Path, ...] = ()) -> None:
+    """--data and --extra-data must be datasets written by egoflow collect."""
+    for flag, path in [("--data", data)] + [("--extra-data", p) for p in extra]:
+        if not (path / "manifest.json").is_file():
+            raise ValueError(f"{flag} {path}: no manifest.json (make one with egoflow collect)")
+
+
 def _path_list(text: str) -> tuple[Path, ...]:
     paths = tuple(Path(s.strip()) for s in text.split(",") if s.strip())
     if not paths:
@@ -184,11 +191,7 @@ def _train(args) -> int:
         raise ValueError(f"--epochs must be >= 1; got {args.epochs}")
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1; got {args.threads}")
-    if not (args.data / "manifest.json").is_file():
-        raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
-    for extra in args.extra_data:
-        if not (extra / "manifest.json").is_file():
-            raise ValueError(f"--extra-data {extra}: no manifest.json (make one with egoflow collect)")
+    _require_datasets(args.data, args.extra_data)
     config = apply_overrides(load_config(args.config), list(args.set))
     kwargs = {} if args.epochs is None else {"epochs": args.epochs}
     summary = train(args.data, config, args.out, seed=args.seed, threads=args.threads, max_steps=args.max_steps,
@@ -205,8 +208,7 @@ def _train_planner(args) -> int:
     from pipeline.learned_training import train_planner
     from planner.learned import LearnedConfigFile
 
-    if not (args.data / "manifest.json").is_file():
-        raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
+    _require_datasets(args.data)
     if not args.perception.is_file():
         raise ValueError(f"--perception {args.perception}: no such file")
     if args.threads < 1:
@@ -261,8 +263,7 @@ def _open_loop(args) -> int:
 def _ablation(args) -> int:
     from perception.ablation import module_ablation_configs, run_ablation
 
-    if not (args.data / "manifest.json").is_file():
-        raise ValueError(f"--data {args.data}: no manifest.json (make one with egoflow collect)")
+    _require_datasets(args.data, args.extra_data)
     try:
         seeds = tuple(int(x) for x in args.seeds.split(",") if x.strip())
     except ValueError:
@@ -273,9 +274,6 @@ def _ablation(args) -> int:
     for c in (c.strip() for c in args.configs.split(",") if c.strip()):
         # 'modules' expands to one row per module, each switched in the default model.
         configs.extend(module_ablation_configs()) if c == "modules" else configs.append(c)
-    for extra in args.extra_data:
-        if not (extra / "manifest.json").is_file():
-            raise ValueError(f"--extra-data {extra}: no manifest.json (make one with egoflow collect)")
     run_ablation(args.data, args.out, configs=configs, seeds=seeds, steps=args.steps, threads=args.threads,
                  command="egoflow " + " ".join(sys.argv[1:]), extra_data=args.extra_data)
     print((args.out / "ablation.md").read_text())

@@ -7,6 +7,7 @@ their name (`mpc-gt`) or are documented baselines (`idm`: a privileged rule-base
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import time
 from dataclasses import dataclass, field
@@ -84,8 +85,8 @@ class PerceptionStackConfig:
             raise ValueError("perception.threads must be >= 1")
         if self.max_forecast_modes < 1:
             raise ValueError("perception.max_forecast_modes must be >= 1")
-        if self.obstacle_inflation_long_m < 0 or self.obstacle_inflation_lat_m < 0:
-            raise ValueError("perception.obstacle_inflation_long_m and perception.obstacle_inflation_lat_m must be >= 0")
+        if not all(math.isfinite(v) and v >= 0 for v in (self.obstacle_inflation_long_m, self.obstacle_inflation_lat_m)):
+            raise ValueError("perception.obstacle_inflation_long_m and perception.obstacle_inflation_lat_m must be finite and >= 0")
         if self.forecast_source not in FORECAST_SOURCES:
             raise ValueError(f"perception.forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {self.forecast_source!r}")
 

@@ -84,8 +84,9 @@ class TrackerConfig:
     gate on the 2-D position innovation); min_hits: matches before a track is reported;
     max_age: frames a track coasts unmatched before it dies; score_threshold: detections below
     are ignored; duplicate_radius_m: detections closer than this to a higher-scored one are
-    duplicates; measure_velocity: the detections' velocities are measurements too (False: the
-    filter estimates velocity from the positions alone); noises are standard deviations."""
+    duplicates; measure_velocity: the detections' velocities are measurements too (False: after
+    a track's birth, which starts from the detection's velocity with a wide prior, the filter
+    updates velocity from the positions alone); noises are standard deviations."""
 
     gate_m: float = 3.0
     use_mahalanobis: bool = False

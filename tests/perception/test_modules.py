@@ -173,12 +173,42 @@ def test_staggered_anchor_rows_sit_between_the_lanes():
     stag = FlowADModel(cfg.replace(model=dataclasses.replace(cfg.model, anchor_stagger=True)))
     y = stag.init_boxes.detach()[:49, 1].reshape(7, 7)
     assert torch.allclose(y[0::2], plain[0::2, :, 1])
-    # Odd rows: half a column (2 m) over, wrapping at the edge; every lateral offset within
-    # +-12 m is now within 1 m of some anchor column.
-    assert torch.allclose(torch.sort(y[1]).values, torch.tensor([-14.0, -10, -6, -2, 2, 6, 10]), atol=1e-5)
+    # Odd rows: half a column (2 m) to the left; every lateral offset within +-12 m is now within
+    # 1 m of some anchor column.
+    assert torch.allclose(y[1], torch.tensor([-14.0, -10, -6, -2, 2, 6, 10]), atol=1e-5)
     cols = torch.cat([y[0], y[1]])
     grid = torch.linspace(-12, 12, 97)
     assert float((grid[:, None] - cols[None]).abs().min(1).values.max()) <= 1.0 + 1e-5
+
+
+def test_broadcast_attention_equals_the_matrix_product_path(monkeypatch):
+    import perception.partition as part
+
+    torch.manual_seed(0)
+    q, k, v = torch.randn(5, 3, 16), torch.randn(5, 4, 16), torch.randn(5, 4, 16)
+    fast = part.attention(q, k, v, 4)  # 4 keys: the broadcast path
+    monkeypatch.setattr(part, "BROADCAST_MAX_KEYS", 0)
+    assert torch.allclose(fast, part.attention(q, k, v, 4), atol=1e-6)
+
+
+def test_inference_fast_paths_equal_the_training_paths(small_config, batch_factory):
+    # With grad off the model takes its inference paths (cached GRU hidden half, folded
+    # enhancement keys/values, memoised single-frame geometry); they must give the outputs of
+    # the plain paths it takes with grad on. Random weights everywhere (the zero-initialised
+    # output layers would hide the enhancement and fusion).
+    torch.manual_seed(0)
+    model = FlowADModel(small_config).eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name != "init_boxes":
+                p.normal_(0.0, 0.05)
+    batch = {k: v[:1] for k, v in batch_factory().items()}
+    plain = model(batch)
+    with torch.no_grad():
+        fast = model(batch)
+    for key in ("logits", "boxes", "motion", "mode_logits"):
+        assert torch.allclose(fast[key], plain[key].detach(), atol=1e-4, rtol=1e-4), key
+    assert not torch.allclose(plain["logits"][0], plain["logits"][-1])  # the layers did something
 
 
 def test_motion_head_shapes():

@@ -62,8 +62,14 @@ def test_extra_data_is_training_only(synthetic_dir, tmp_path):
     train, val, _ = open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(extra,))
     assert [e.name for e in val.episodes] == [e.name for e in base_val.episodes]  # held-out split unchanged
     assert len(train) == len(base_train) + 12 and all(extra in c.parents for e in train.episodes[-2:] for c in e.chunks)
-    with pytest.raises(DatasetError, match="main dataset itself"):
+    with pytest.raises(DatasetError, match="main dataset or listed twice"):
         open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(synthetic_dir,))
+    with pytest.raises(DatasetError, match="listed twice"):
+        open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(extra, extra))
+    # An extra dataset replaying a held-out episode's traffic (same scenario and seed) is refused.
+    replay = write_synthetic_dataset(tmp_path / "replay", episodes=2, frames=4, chunk_frames=2)
+    with pytest.raises(DatasetError, match="replays held-out traffic"):
+        open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(replay,))
     other_rig = write_synthetic_dataset(tmp_path / "rig", episodes=1, frames=4, chunk_frames=2, height=32, width=64)
     with pytest.raises(DatasetError, match="camera rig"):
         open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(other_rig,))
@@ -100,6 +106,10 @@ def test_train_resume_and_evaluate(synthetic_dir, small_config, tmp_path):
     other = small_config.replace(flow=dataclasses.replace(small_config.flow, temporal=False))
     with pytest.raises(CheckpointError, match="different config"):
         train(synthetic_dir, other, out, epochs=2, seed=0, threads=1, max_steps=6, progress=False)
+    extra = write_synthetic_dataset(tmp_path / "extra", episodes=1, frames=4, chunk_frames=2, seed=7)
+    with pytest.raises(CheckpointError, match="other data"):  # resuming on other data would mix two runs
+        train(synthetic_dir, small_config, out, epochs=2, seed=0, threads=1, max_steps=6, progress=False,
+              extra_data=(extra,))
     res = evaluate_checkpoint(out / "model.pt", synthetic_dir, tmp_path / "eval", threads=1, progress=False)
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     for key in ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE"):
