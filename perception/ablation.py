@@ -75,17 +75,18 @@ def _toggle(spec: str) -> tuple[str, PerceptionConfig]:
 
 def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: int, steps: int, threads: int,
                     progress: bool, extra_data: tuple[Path, ...] = ()) -> dict[str, Any]:
-    from perception.train import _normalised_config, train
+    from perception.config import normalised_config_dict
+    from perception.train import train, training_data_identity
 
     summary_path = run_dir / "train_summary.json"
     model_path = run_dir / "model.pt"
     if summary_path.is_file() and model_path.is_file():
         summary = json.loads(summary_path.read_text())
         blob = torch.load(model_path, map_location="cpu", weights_only=False)
-        same_data = (_same_path(summary.get("data_dir"), data_dir)
-                     and [Path(d).resolve() for d in summary.get("extra_data", [])] == [Path(d).resolve() for d in extra_data])
-        if summary.get("steps") == steps and summary.get("seed") == seed and _normalised_config(blob.get("config")) == cfg.to_dict() \
-                and same_data:
+        same_data = summary.get("data_dir") is not None and training_data_identity(
+            summary["data_dir"], summary.get("extra_data", [])) == training_data_identity(data_dir, extra_data)
+        if summary.get("steps") == steps and summary.get("seed") == seed \
+                and normalised_config_dict(blob.get("config")) == cfg.to_dict() and same_data:
             summary["reused"] = True
             return summary
     extra = f" --extra-data {','.join(str(d) for d in extra_data)}" if extra_data else ""
@@ -94,9 +95,6 @@ def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: 
     return train(data_dir, cfg, run_dir, epochs=1000, seed=seed, threads=threads, max_steps=steps, resume=True,
                  progress=progress, command=cmd, extra_data=extra_data)
 
-
-def _same_path(a: str | Path | None, b: str | Path) -> bool:
-    return a is not None and Path(a).resolve() == Path(b).resolve()
 
 
 def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0) -> dict[str, float]:

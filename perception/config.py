@@ -287,3 +287,13 @@ def baseline_config(config: PerceptionConfig | None = None) -> PerceptionConfig:
                                size_adjustment=False, spatial=False, temporal=False,
                                prediction_losses=False, object_enhancement=False)
     return config.replace(flow=flow)
+
+
+def normalised_config_dict(raw: Any) -> Any:
+    """A stored config dict with the current defaults filled in (keys added since it was written),
+    for comparing a saved run's config with today's; an unreadable one is returned as stored (so
+    the comparison refuses it)."""
+    try:
+        return config_from_dict(raw).to_dict()
+    except (ConfigError, TypeError, AttributeError):
+        return raw

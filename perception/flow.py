@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from perception.partition import MultiHeadAttention
+from perception.partition import MultiHeadAttention, cached_on_parameters
 
 
 def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
@@ -45,18 +45,15 @@ def gru_constant_hidden(owner: nn.Module, gru: nn.GRUCell, x: torch.Tensor, key:
     r, z = sigmoid(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z}), n = tanh(W_in x + b_in + r (W_hn h + b_hn)),
     h' = n + z (h - n). x (S, C) -> (S, C)."""
     C = gru.hidden_size
-    watched = tuple(params) + (gru.weight_ih, gru.bias_ih, gru.weight_hh, gru.bias_hh)
-    version = tuple((p._version, p.data_ptr()) for p in watched)
-    cache = owner.__dict__.setdefault("_gru_cache", {})
-    hit = cache.get((key, x.shape[0]))
-    if hit is None or hit[0] != version:
-        with torch.no_grad():
-            h = hidden_fn().reshape(x.shape[0], C).contiguous()
-            gh = F.linear(h, gru.weight_hh, gru.bias_hh)
-            rows = gru.bias_ih + torch.cat([gh[:, : 2 * C], torch.zeros_like(h)], dim=1)  # input bias + hidden r, z
-            hit = (version, rows, gh[:, 2 * C:].contiguous(), h, gru.weight_ih.t().contiguous())
-        cache[(key, x.shape[0])] = hit
-    _, rows, h_n, h, w_t = hit
+
+    def build():
+        h = hidden_fn().reshape(x.shape[0], C).contiguous()
+        gh = F.linear(h, gru.weight_hh, gru.bias_hh)
+        rows = gru.bias_ih + torch.cat([gh[:, : 2 * C], torch.zeros_like(h)], dim=1)  # input bias + hidden r, z
+        return rows, gh[:, 2 * C:].contiguous(), h, gru.weight_ih.t().contiguous()
+
+    rows, h_n, h, w_t = cached_on_parameters(owner, ("gru", key, x.shape[0]),
+                                             tuple(params) + (gru.weight_ih, gru.bias_ih, gru.weight_hh, gru.bias_hh), build)
     gi = torch.addmm(rows, x, w_t)
     r, z = torch.sigmoid(gi[:, : 2 * C]).chunk(2, dim=1)
     n = torch.tanh(torch.addcmul(gi[:, 2 * C:], r, h_n))

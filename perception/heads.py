@@ -131,8 +131,10 @@ class DecoderLayer(nn.Module):
         z = local[..., 2] + box[..., 2:3]
         return torch.stack([x, y, z], dim=-1)
 
-    def forward(self, query: torch.Tensor, pos: torch.Tensor, box: torch.Tensor, ctx: dict
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, query: torch.Tensor, pos: torch.Tensor, box: torch.Tensor, ctx: dict,
+                flow_kv: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """flow_kv: this layer's object-enhancement keys/values, precomputed at inference
+        (FlowADModel._enhancement_kv); else they come from ctx["flow_tokens"]."""
         B, M, C = query.shape
         T, P = self.T, self.P
         qn = self.norm1(query) + pos
@@ -164,10 +166,10 @@ class DecoderLayer(nn.Module):
                               cam.reshape(B, T, M, P), w, num_cameras=N, image_size=(H_img, W_img))
         query = query + self.sample_proj(self.norm2(agg))
 
-        if self.enhance is not None and (ctx.get("flow_tokens") is not None or ctx.get("flow_kv") is not None):
+        if self.enhance is not None and (ctx.get("flow_tokens") is not None or flow_kv is not None):
             covered = covered_units(uv_sel[:, -1], cam[:, -1], any_valid[:, -1], ctx["col_units"], image_width=W_img,
                                     num_cameras=N, num_units=ctx["num_units"], num_queries=M)
-            query = self.enhance(query, ctx.get("flow_tokens"), covered, kv=ctx.get("flow_kv"))
+            query = self.enhance(query, ctx.get("flow_tokens"), covered, kv=flow_kv)
 
         query = query + self.ffn(query)
         logit = self.cls(query).squeeze(-1)

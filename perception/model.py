@@ -27,7 +27,7 @@ from perception.flow import SpatialFlow, TemporalFlow, TokenFusion
 from perception.geometry import partition_start_column, scaled_unit_sizes, unit_size_scales
 from perception.heads import (NUM_LEVELS, DecoderLayer, MotionHead, encode_boxes, focal_loss, hungarian_match,
                               relative_transforms)
-from perception.partition import (LocalAggregation, PartitionGeometry, extract_units, partition_geometry,
+from perception.partition import (LocalAggregation, PartitionGeometry, cached_on_parameters, extract_units, partition_geometry,
                                   scatter_tokens, scatter_units, to_ring, unit_row_tokens)
 
 CHECKPOINT_VERSION = 1
@@ -262,7 +262,6 @@ class FlowADModel(nn.Module):
             "proj": intr @ extr[..., :3, :],
             "image_size": (m.image_height, m.image_width),
             "flow_tokens": flow_tokens,
-            "flow_kv": None,
             "col_units": col_units,
             "num_units": self.U,
         }
@@ -272,10 +271,8 @@ class FlowADModel(nn.Module):
         query = self.query_embed[None] + self.ego_embed(_ego_velocity(poses, ts) / 10.0)[:, None]
         logits, boxes = [], []
         for i, layer in enumerate(self.layers):
-            if flow_kv is not None:
-                ctx["flow_kv"] = flow_kv[i]
             pos = self.pos_mlp(self._normalise(box))
-            query, logit, box = layer(query, pos, box, ctx)
+            query, logit, box = layer(query, pos, box, ctx, flow_kv=None if flow_kv is None else flow_kv[i])
             logits.append(logit)
             boxes.append(box)
         traj, mode_logits = self.motion(query, box)
@@ -290,19 +287,17 @@ class FlowADModel(nn.Module):
         per-unit constant, folded once and cached until a parameter changes (one matrix product
         per frame instead of 1 + layers). Returns per layer (B, L U, 2C)."""
         kvs = [layer.enhance.kv for layer in self.layers]
-        watched = (self.unit_proj.weight, self.unit_proj.bias, self.unit_embed) + tuple(
+
+        def build():
+            w_kv = torch.cat([lin.weight for lin in kvs])  # (layers 2C, C)
+            b_kv = torch.cat([lin.bias for lin in kvs])
+            w = w_kv @ self.unit_proj.weight  # (layers 2C, C)
+            const = (self.unit_embed + self.unit_proj.bias) @ w_kv.t() + b_kv  # (L, U, layers 2C)
+            return w, const.reshape(-1, w.shape[0])
+
+        params = (self.unit_proj.weight, self.unit_proj.bias, self.unit_embed) + tuple(
             p for lin in kvs for p in (lin.weight, lin.bias))
-        version = tuple((p._version, p.data_ptr()) for p in watched)
-        hit = self.__dict__.get("_enh_kv_cache")
-        if hit is None or hit[0] != version:
-            with torch.no_grad():
-                w_kv = torch.cat([lin.weight for lin in kvs])  # (layers 2C, C)
-                b_kv = torch.cat([lin.bias for lin in kvs])
-                w = w_kv @ self.unit_proj.weight  # (layers 2C, C)
-                const = (self.unit_embed + self.unit_proj.bias) @ w_kv.t() + b_kv  # (L, U, layers 2C)
-            hit = (version, w, const.reshape(-1, w.shape[0]))
-            self.__dict__["_enh_kv_cache"] = hit
-        _, w, const = hit
+        w, const = cached_on_parameters(self, "enhancement_kv", params, build)
         return list((F.linear(summary, w) + const).chunk(len(kvs), dim=-1))
 
     def _planning_context(self, cur: FrameState, flats_cur: list[torch.Tensor], summary: torch.Tensor | None) -> dict[str, Any]:

@@ -159,9 +159,9 @@ def units_from_ring_order(seq: torch.Tensor) -> torch.Tensor:
 
 
 # Up to this many keys, attention is computed by broadcasting instead of batched matrix products:
-# for the aggregation windows (3 columns) and the spatial flow's row pairs it is 2.4x faster on
-# this CPU (measured 124 vs 302 us for 48 sequences of 3 tokens), while for longer sequences
-# (the decoder's 49 queries, the temporal flow's 48 units) the matrix products win.
+# for the aggregation windows (3 columns) and the spatial flow's row pairs the many tiny batched
+# products cost more than the arithmetic, while for longer sequences (the decoder's 49 queries,
+# the temporal flow's 48 units) the matrix products win (`egoflow bench` measures the model).
 BROADCAST_MAX_KEYS = 8
 
 
@@ -182,6 +182,20 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> 
     vh = v.reshape(S, -1, heads, d).transpose(1, 2)
     w = torch.softmax(qh @ kh.transpose(-1, -2) * (d ** -0.5), dim=-1)
     return (w @ vh).transpose(1, 2).reshape(S, Lq, D)
+
+
+def cached_on_parameters(owner: nn.Module, key: object, params, build):
+    """`build()` (run without grad) cached on `owner` under `key` until any of `params` changes
+    (in-place update or new storage): inference-time products of parameters, e.g. fused
+    projection weights, computed once instead of every frame."""
+    version = tuple((p._version, p.data_ptr()) for p in params)
+    cache = owner.__dict__.setdefault("_parameter_cache", {})
+    hit = cache.get(key)
+    if hit is None or hit[0] != version:
+        with torch.no_grad():
+            hit = (version, build())
+        cache[key] = hit
+    return hit[1]
 
 
 class MultiHeadAttention(nn.Module):
@@ -211,13 +225,8 @@ class MultiHeadAttention(nn.Module):
         return self.out(attention(qq, kk, vv, self.heads))
 
     def _fused(self, name: str, layers: tuple[nn.Linear, ...]) -> tuple[torch.Tensor, torch.Tensor]:
-        key = tuple((lin.weight._version, lin.bias._version, lin.weight.data_ptr()) for lin in layers)
-        cache = self.__dict__.setdefault("_fused_cache", {})
-        hit = cache.get(name)
-        if hit is None or hit[0] != key:
-            hit = (key, torch.cat([lin.weight for lin in layers]).detach(), torch.cat([lin.bias for lin in layers]).detach())
-            cache[name] = hit
-        return hit[1], hit[2]
+        return cached_on_parameters(self, name, [p for lin in layers for p in (lin.weight, lin.bias)],
+                                    lambda: (torch.cat([lin.weight for lin in layers]), torch.cat([lin.bias for lin in layers])))
 
 
 class LocalAggregation(nn.Module):

@@ -25,7 +25,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from perception.config import ConfigError, PerceptionConfig, config_from_dict, load_config
+from perception.config import PerceptionConfig, load_config, normalised_config_dict
 from perception.dataset import open_dataset
 from perception.model import CheckpointError, FlowADModel, count_parameters, save_checkpoint
 
@@ -90,33 +90,30 @@ def train(data_dir: str | Path, config: PerceptionConfig, out_dir: str | Path, e
         torch.set_flush_denormal(False)
 
 
-def _normalised_config(raw: Any) -> Any:
-    """A stored config dict with the current defaults filled in (keys added since it was written)."""
-    try:
-        return config_from_dict(raw).to_dict()
-    except (ConfigError, TypeError, AttributeError):
-        return raw  # unreadable: compared as stored, so it is refused
+def training_data_identity(data_dir: str | Path, extra_data=()) -> dict[str, Any]:
+    """What a run trains on (resolved paths): resuming or reusing a run on other data would mix
+    two runs under one summary."""
+    return {"data_dir": str(Path(data_dir).resolve()), "extra_data": [str(Path(d).resolve()) for d in extra_data]}
 
 
 def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resume, progress, command,
            extra_data=()) -> dict[str, Any]:
     torch.set_num_threads(threads)
     seed_everything(seed)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     tc = config.train
     train_ds, val_ds, manifest = open_dataset(data_dir, config.model.num_frames, val_fraction=tc.val_fraction,
                                                seed=tc.split_seed, extra_dirs=extra_data)
     if len(train_ds) == 0:
         raise ValueError(f"{data_dir}: no training frames after the episode split")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)  # only once the data is known good
     gen = torch.Generator().manual_seed(seed)
     loader = DataLoader(train_ds, batch_size=tc.batch_size, shuffle=True, generator=gen, drop_last=False,
                         num_workers=0)
     steps_per_epoch = len(loader)
     total = epochs * steps_per_epoch if max_steps is None else min(max_steps, epochs * steps_per_epoch)
 
-    # What the run trains on: resuming on other data would mix two runs under one summary.
-    data_identity = {"data_dir": str(Path(data_dir).resolve()), "extra_data": [str(Path(d).resolve()) for d in extra_data]}
+    data_identity = training_data_identity(data_dir, extra_data)
     model = FlowADModel(config)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, total, tc.warmup_steps))
@@ -124,7 +121,7 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
     state_path = out / "last.pt"
     if resume and state_path.is_file():
         blob = torch.load(state_path, map_location="cpu", weights_only=False)
-        if _normalised_config(blob.get("config")) != config.to_dict():
+        if normalised_config_dict(blob.get("config")) != config.to_dict():
             raise CheckpointError(f"{state_path} was written with a different config; use a new --out or the same config")
         if blob.get("data") is not None and blob["data"] != data_identity:
             raise CheckpointError(f"{state_path} was trained on other data ({blob['data']}); use a new --out or the same data")

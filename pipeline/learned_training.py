@@ -34,6 +34,20 @@ from planner.learned import (COMMANDS, SCENE_KEYS, EgoPlanningHead, LearnedConfi
 FEATURE_KEYS = tuple(k for k in SCENE_KEYS if k != "ego_poses")  # the perception's part of the scene features
 
 
+def require_expert_dataset(data_dir: Path) -> list:
+    """The dataset's episodes, if an expert drove it (its motion is the imitation target); a
+    perception-driven dataset (collect --expert full) is refused with a ValueError."""
+    from perception.dataset import read_manifest
+    from pipeline.collect import EXPERTS
+
+    manifest, episodes = read_manifest(data_dir)
+    driver = manifest.get("expert")
+    if driver is not None and driver not in EXPERTS:
+        raise ValueError(f"{data_dir}: driven by '{driver}', not an expert ({', '.join(EXPERTS)}): "
+                         "its motion is no imitation target (perception training data only)")
+    return episodes
+
+
 def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str, *, threads: int = 2,
                          progress: bool = True, max_frames: int | None = None, feedback: bool = True) -> dict[str, Any]:
     """Run the frozen perception over every frame of the split ('train', 'val' or 'all'), one
@@ -50,8 +64,7 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     sees a fixed partition (straight-ahead history), the planner's ego status still the executed
     poses, as the stack runs with perception.feedback = false.
     """
-    from perception.dataset import read_manifest, split_episodes
-    from pipeline.collect import EXPERTS
+    from perception.dataset import split_episodes
     from perception.heads import decode_boxes
     from perception.inference import FlowADPerception, fixed_partition_like
     from perception.model import load_checkpoint
@@ -59,11 +72,7 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     torch.set_num_threads(threads)
     model, _ = load_checkpoint(perception_checkpoint)
     perception = FlowADPerception(model, score_threshold=0.0)
-    manifest, episodes = read_manifest(data_dir)
-    driver = manifest.get("expert")
-    if driver is not None and driver not in EXPERTS:
-        raise ValueError(f"{data_dir}: driven by '{driver}', not an expert ({', '.join(EXPERTS)}): "
-                         "its motion is no imitation target (perception training data only)")
+    episodes = require_expert_dataset(data_dir)
     if split != "all":
         train, val = split_episodes(episodes, model.config.train.val_fraction, model.config.train.split_seed)
         episodes = train if split == "train" else val
@@ -199,10 +208,11 @@ def train_planner(perception_checkpoint: Path, data_dir: Path, out_dir: Path, co
     """Cache features, train the head, evaluate on the held-out split, write the checkpoint."""
     torch.manual_seed(seed)
     np.random.seed(seed)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     if not Path(perception_checkpoint).is_file():
         raise ValueError(f"--perception {perception_checkpoint}: no such file")
+    require_expert_dataset(data_dir)  # before anything is written
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     opts = {"max_frames": max_frames} if max_frames is not None else {}
     train_cache = cached_scene_features(perception_checkpoint, data_dir, "train", cache_dir, threads=threads, progress=progress, **opts)

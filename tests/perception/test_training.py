@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from perception.config import baseline_config
+from perception.config import PerceptionConfig, baseline_config
 from perception.dataset import ClipDataset, DatasetError, open_dataset, read_manifest, split_episodes, write_synthetic_dataset
 from perception.evaluate import evaluate, evaluate_checkpoint
 from perception.model import CheckpointError, FlowADModel, load_checkpoint, save_checkpoint
 from perception.train import train
+from perception.train import train as train_model  # the test below names its split `train`
 
 
 @pytest.mark.parametrize("which", ["full", "baseline"])
@@ -70,6 +71,10 @@ def test_extra_data_is_training_only(synthetic_dir, tmp_path):
     replay = write_synthetic_dataset(tmp_path / "replay", episodes=2, frames=4, chunk_frames=2)
     with pytest.raises(DatasetError, match="replays held-out traffic"):
         open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(replay,))
+    with pytest.raises(DatasetError, match="main dataset"):  # refused before anything is written
+        train_model(synthetic_dir, PerceptionConfig(), tmp_path / "never", epochs=1, threads=1, max_steps=1,
+                    progress=False, extra_data=(synthetic_dir,))
+    assert not (tmp_path / "never").exists()
     other_rig = write_synthetic_dataset(tmp_path / "rig", episodes=1, frames=4, chunk_frames=2, height=32, width=64)
     with pytest.raises(DatasetError, match="camera rig"):
         open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(other_rig,))
