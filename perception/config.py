@@ -9,6 +9,7 @@ in `FlowConfig`; with every switch off the model is the plain sparse-query basel
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -158,6 +159,13 @@ class TrainConfig:
     val_fraction: float = 0.2
     split_seed: int = 0  # seeds the held-out episode split (fixed across training seeds)
     history_grad: bool = False  # backprop through past frames' backbone (slower)
+    # Training only: each clip's anchors move by a uniform offset in [-x, x] x [-y, y] metres
+    # (forward, right) before the first decoder layer. Cars in the recorded data sit mostly on
+    # lane centres, which is where the anchor columns are, so without it the regression rarely
+    # has to move a query sideways and the detector snaps cars between lanes onto a column.
+    # Measured with [3, 2] (data/percep, 3,600 steps, seed 0, the 19 held-out episodes): mAP
+    # 0.089 vs 0.249 without, and no gain between lanes (1.40 vs 1.42 m lateral error). Off.
+    anchor_jitter_m: tuple[float, float] = (0.0, 0.0)
 
     def validate(self) -> None:
         _check(self.batch_size >= 1, "train.batch_size", "must be >= 1")
@@ -166,6 +174,8 @@ class TrainConfig:
         _check(self.log_every >= 1, "train.log_every", "must be >= 1")
         _check(0.0 <= self.val_fraction < 1.0, "train.val_fraction", "must be in [0, 1)")
         _check(self.split_seed >= 0, "train.split_seed", "must be >= 0")
+        _check(len(self.anchor_jitter_m) == 2 and all(math.isfinite(v) and v >= 0 for v in self.anchor_jitter_m),
+               "train.anchor_jitter_m", "needs two finite values >= 0 [m] (forward, right)")
 
 
 @dataclass(frozen=True)

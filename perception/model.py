@@ -268,6 +268,11 @@ class FlowADModel(nn.Module):
         if T != m.num_frames:
             raise ValueError(f"decode needs {m.num_frames} frames (model.num_frames), got {T}")
         box = self.init_boxes[None].expand(B, -1, -1)
+        jitter = self.config.train.anchor_jitter_m
+        if self.training and any(v > 0 for v in jitter):
+            # Training only (train.anchor_jitter_m): the global RNG, seeded by the training seed.
+            noise = (torch.rand(B, box.shape[1], 2, dtype=box.dtype) * 2 - 1) * torch.tensor(jitter, dtype=box.dtype)
+            box = torch.cat([box[..., :2] + noise, box[..., 2:]], dim=-1)
         query = self.query_embed[None] + self.ego_embed(_ego_velocity(poses, ts) / 10.0)[:, None]
         logits, boxes = [], []
         for i, layer in enumerate(self.layers):

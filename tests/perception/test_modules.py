@@ -244,3 +244,35 @@ def test_model_shapes_for_every_ablation(name, cfg, batch):
     losses["total"].backward()
     if name == "baseline":
         assert model.flow_levels == ()
+
+
+def test_anchor_jitter_moves_the_anchors_in_training_only_and_follows_the_seed(small_config, batch):
+    jittered = small_config.replace(train=dataclasses.replace(small_config.train, anchor_jitter_m=(3.0, 2.0)))
+    torch.manual_seed(0)
+    plain_model = FlowADModel(small_config)
+    model = FlowADModel(jittered)
+    model.load_state_dict(plain_model.state_dict())
+
+    def first_layer_boxes(m, seed):
+        torch.manual_seed(seed)
+        return m(batch)["boxes"][0].detach()
+
+    model.train(), plain_model.train()
+    a, b, c = first_layer_boxes(model, 1), first_layer_boxes(model, 1), first_layer_boxes(model, 2)
+    assert torch.equal(a, b) and not torch.allclose(a, c)  # seeded, and it does move them
+    # The zero-initialised regression leaves the first layer's boxes at the (jittered) anchors.
+    moved = a[..., :2] - first_layer_boxes(plain_model, 1)[..., :2]
+    assert moved.abs().amax() > 0.5
+    assert (moved[..., 0].abs() <= 3.0 + 1e-5).all() and (moved[..., 1].abs() <= 2.0 + 1e-5).all()
+    model.eval(), plain_model.eval()
+    with torch.no_grad():
+        assert torch.equal(first_layer_boxes(model, 1), first_layer_boxes(plain_model, 2))  # none at inference
+
+
+@pytest.mark.parametrize("bad", [(-1.0, 0.0), (float("nan"), 1.0), (1.0,)])
+def test_anchor_jitter_rejects_bad_values(bad):
+    from perception.config import ConfigError
+
+    cfg = PerceptionConfig()
+    with pytest.raises(ConfigError, match="train.anchor_jitter_m"):
+        dataclasses.replace(cfg.train, anchor_jitter_m=bad).validate()
