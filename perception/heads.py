@@ -66,7 +66,7 @@ class ObjectFlowEnhancement(nn.Module):
         # Units a query's points do not fall on get a -1e9 logit: exactly zero weight after the
         # softmax, as -inf would give, without NaN rows for queries that cover no unit at all
         # (their output is zeroed below). Fewer tensor ops than masking: this runs per layer.
-        bias = (covered.to(q.dtype) - 1.0).mul_(1e9)[:, None]  # (B, 1, M, S)
+        bias = torch.where(covered, 0.0, -1e9).to(q.dtype)[:, None]  # (B, 1, M, S)
         attn = torch.softmax(torch.add(bias, q @ k.transpose(-1, -2), alpha=1.0 / math.sqrt(d)), dim=-1)
         any_cov = covered.any(-1, keepdim=True).to(q.dtype)  # (B, M, 1)
         out = (attn @ v).transpose(1, 2).reshape(B, M, C) * any_cov

@@ -117,7 +117,7 @@ class FlowADPerception:
             raise ValueError(f"timestamp {ts} is not after the previous one {self.state.last_timestamp}; call reset()")
         return img, intr, extr, hist[-3:], ts
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def encode(self, img: np.ndarray, intr: np.ndarray, extr: np.ndarray, poses3: np.ndarray, ts: float) -> FrameState:
         import dataclasses
 
@@ -130,13 +130,13 @@ class FlowADPerception:
                                         torch.from_numpy(rel).float()[None], torch.tensor([ts], dtype=torch.float64))
         return dataclasses.replace(frame, pose=torch.from_numpy(poses3[-1:].copy()))
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def step(self, images, intrinsics, extrinsics, ego_poses_history, timestamp) -> Detections:
         """One frame: validate, encode it once, decode over the cached history -> Detections."""
         out = self.forward_frame(images, intrinsics, extrinsics, ego_poses_history, timestamp)
         return self._to_detections(out, self.state.last_timestamp)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def forward_frame(self, images, intrinsics, extrinsics, ego_poses_history, timestamp) -> dict:
         """As `step`, but returns the model's raw decode output (batch 1), e.g. for caching
         training features of a learned planner exactly as the stack computes them."""
