@@ -9,6 +9,7 @@ history (fixed start point, sizes unchanged), the ablation of issue 6.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -60,6 +61,28 @@ def detections_to_world(dets, ego) -> list[Detection]:
                 forecast_probs=None if trajs is None else dets.mode_probs[k],
             )
         )
+    return out
+
+
+def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float) -> list[Detection]:
+    """Detections within max_offset_m [m] of their closest lane's centre line (closest by
+    position and heading; `road` is the sims.roads.RoadMap) moved sideways onto it, their
+    forecasts shifted by the same vector; the others unchanged."""
+    out = []
+    for det in detections:
+        if not det.is_finite():  # the tracker drops it and records why
+            out.append(det)
+            continue
+        xy = np.array([det.x, det.y])
+        lane = road.lane(road.closest_lane(xy, det.yaw))
+        s, lateral = lane.local_coordinates(xy)
+        if abs(lateral) > max_offset_m:
+            out.append(det)
+            continue
+        centre = np.asarray(lane.position(s, 0.0), dtype=float)
+        shift = centre - xy
+        out.append(dataclasses.replace(det, x=float(centre[0]), y=float(centre[1]),
+                                       forecasts=None if det.forecasts is None else det.forecasts + shift))
     return out
 
 
@@ -152,12 +175,14 @@ class FullStackAgent(PlannerAgent):
         t1 = time.perf_counter()
         latency["perception"] = 1e3 * (t1 - t0)
         detections = detections_to_world(dets, obs.ego) if dets is not None else []
+        pc = self.config.perception
+        if pc.lane_snap_m > 0 and detections:
+            detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m)
         self.tracker_state, report = self.tracker.step(self.tracker_state, detections, obs.dt_s)
         events.extend(f"tracker:{e}" for e in report.events if e != "no_detections" or dets is not None)
         run = self.config.run
         steps = int(round(run.forecast_horizon_s / obs.dt_s))
         tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
-        pc = self.config.perception
         obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability,
                                         use_perception_forecasts=pc.forecast_source == "perception",
                                         inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m))

@@ -77,6 +77,12 @@ class PerceptionStackConfig:
     # perception's position error, which the MPC's margins (tuned on ground truth) do not have.
     obstacle_inflation_long_m: float = 0.0
     obstacle_inflation_lat_m: float = 0.0
+    # Map prior [m]: a detection within this lateral distance of its closest lane's centre line
+    # (by position and heading, from the map the planner also uses) is moved onto it, forecasts
+    # with it; 0 = off. The detector's anchor columns sit on lane centres in the ego frame, so
+    # while the ego is off its lane centre (changing lanes) cars are reported on a column, up to
+    # half a lane from where they drive. Cars that are themselves between lanes get snapped too.
+    lane_snap_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -87,6 +93,8 @@ class PerceptionStackConfig:
             raise ValueError("perception.max_forecast_modes must be >= 1")
         if not all(math.isfinite(v) and v >= 0 for v in (self.obstacle_inflation_long_m, self.obstacle_inflation_lat_m)):
             raise ValueError("perception.obstacle_inflation_long_m and perception.obstacle_inflation_lat_m must be finite and >= 0")
+        if not (math.isfinite(self.lane_snap_m) and self.lane_snap_m >= 0):
+            raise ValueError(f"perception.lane_snap_m must be finite and >= 0, got {self.lane_snap_m}")
         if self.forecast_source not in FORECAST_SOURCES:
             raise ValueError(f"perception.forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {self.forecast_source!r}")
 

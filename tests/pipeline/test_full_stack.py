@@ -6,7 +6,7 @@ import numpy as np
 
 from perception.inference import Detections
 from pipeline.evaluate import load_stack_config
-from pipeline.full_stack import FeedbackConfig, FullStackAgent, detections_to_world, tracks_to_obstacles
+from pipeline.full_stack import FeedbackConfig, FullStackAgent, detections_to_world, snap_to_lane_centres, tracks_to_obstacles
 from pipeline.results import episode_summary
 from pipeline.tracker import Detection, Tracker, TrackerState
 from planner.mpc import MpcPlanner
@@ -50,7 +50,7 @@ def test_full_stack_survives_faults_and_records_them():
         frame = render(world, road)
         if world.step == 12:  # a dropped camera: one view missing
 
-            return replace(frame, images=frame.images[:5]) if False else _FrameMissingCamera(frame)
+            return _FrameMissingCamera(frame)
         return frame
 
     record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=dropping_sensor, max_steps=16)
@@ -107,3 +107,43 @@ def test_detection_conversion_round_trip():
     assert [(o.length - b.length, o.width - b.width) for o, b in zip(wide, obstacles)] == [(2.0, 1.0)] * 2
     step = np.diff(seen_cv.forecasts[0].positions, axis=0)
     assert np.allclose(step, step[0]) and np.allclose(step[0], np.array([seen_cv.vx, seen_cv.vy]) * 0.1)
+
+
+def test_lane_snap_moves_detections_onto_the_closest_lane_centre():
+    from highway_env.road.road import RoadNetwork
+
+    from sims.roads import RoadMap
+
+    road = RoadMap(RoadNetwork.straight_road_network(lanes=3, length=1000.0))  # centres y = 0, 4, 8
+    fc = np.tile([[100.0, 5.2]], (2, 30, 1))
+    near = Detection(100.0, 5.2, 0.0, 5, 2, 20, 0, 0.9, forecasts=fc, forecast_probs=np.array([0.5, 0.5]))
+    between = Detection(200.0, 6.5, 0.0, 5, 2, 20, 0, 0.9)
+    nan = Detection(300.0, float("nan"), 0.0, 5, 2, 20, 0, 0.9)
+    a, b, c = snap_to_lane_centres([near, between, nan], road, 2.0)
+    assert np.allclose([a.x, a.y], [100.0, 4.0]) and np.allclose(a.forecasts[..., 1], 4.0)
+    assert (a.vx, a.score) == (near.vx, near.score)
+    assert np.allclose([b.x, b.y], [200.0, 8.0])  # 1.5 m from the lane at 8 m, 2.5 m from 4 m
+    assert c is nan  # left for the tracker to drop and record
+    (kept,) = snap_to_lane_centres([between], road, 1.0)  # further than 1 m from every centre
+    assert kept is between
+
+
+def test_full_stack_with_lane_snap_plans_around_lane_centred_cars():
+    # The scripted car 30 m ahead, reported 1.3 m right of the ego: the map prior puts it on the
+    # centre line of the lane it is reported in (highway-env's straight lanes: y = 0, 4, 8, 12 m).
+    class OffCentre(ScriptedPerception):
+        def step(self, *args):
+            dets = super().step(*args)
+            dets.boxes[:, 1] = 1.3
+            return dets
+
+    def lane_offsets(overrides):
+        config = load_stack_config(None, ("mpc.solver.compile_functions=false",) + overrides)
+        agent = FullStackAgent("full", OffCentre(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
+        record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=4)
+        ys = np.array([box[1] for f in record.frames for box in f.perceived])
+        assert len(ys)
+        return np.abs((ys + 2.0) % 4.0 - 2.0)  # distance from the nearest lane centre [m]
+
+    assert (lane_offsets(("perception.lane_snap_m=2",)) < 0.05).all()
+    assert (lane_offsets(()) > 0.5).all()  # without it the planner sees the reported offset
