@@ -7,6 +7,7 @@ episodes.jsonl (atomically) with its trace; summary.json and report.html are wri
 from __future__ import annotations
 
 import concurrent.futures as cf
+import json
 import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,7 +113,45 @@ def validate(req: EvaluateRequest) -> StackConfig:
         raise ValueError(f"--out {req.out} exists and is not a folder")
     config = load_stack_config(req.config_path, req.overrides)
     build_stack(req.stack, config)  # fails early on a stack that cannot be built (e.g. missing checkpoint)
+    check_resumable(req.out, run_identity(req, config))
     return config
+
+
+RUN_FILE = "run.json"
+
+
+def run_identity(req: EvaluateRequest, config: StackConfig) -> dict:
+    """What makes the episodes of one --out folder comparable: the stack, its whole config and
+    the step cap (scenarios, seeds and episode counts may grow between resumed runs)."""
+    return {"stack": req.stack, "max_steps": req.max_steps, "config": json.loads(json.dumps(to_dict(config)))}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_resumable(out: Path, identity: dict) -> None:
+    """A rerun into a folder skips the episodes already there, so they must come from the same
+    run: refuse a folder whose run.json names another stack, config or step cap."""
+    path = out / RUN_FILE
+    if not path.exists():
+        return
+    try:
+        before = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: unreadable ({exc}); move the folder away to start over") from None
+    if before != identity:
+        old, new = _flat(before), _flat(identity)
+        keys = sorted(k for k in old.keys() | new.keys() if old.get(k, "<missing>") != new.get(k, "<missing>"))
+        shown = ", ".join(f"{k} ({old.get(k, '<missing>')!r} -> {new.get(k, '<missing>')!r})" for k in keys[:3])
+        more = f" and {len(keys) - 3} more" if len(keys) > 3 else ""
+        raise ValueError(f"--out {out} holds episodes of another run: {shown}{more}; use another --out, or the same settings to resume")
 
 
 def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: int | None):
@@ -125,6 +164,7 @@ def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: i
 def run_evaluate(req: EvaluateRequest, progress: bool = True) -> dict:
     config = validate(req)
     req.out.mkdir(parents=True, exist_ok=True)
+    write_json(req.out / RUN_FILE, run_identity(req, config))
     log = EpisodeLog(req.out)
     done = log.keys()
     jobs = [

@@ -76,6 +76,23 @@ def test_contract_determinism_and_resume(tmp_path):
     after = [json.loads(l) for l in (a / "episodes.jsonl").read_text().splitlines()]
     assert sorted((e["scenario"], e["seed"]) for e in after) == sorted((e["scenario"], e["seed"]) for e in episodes)
     assert json.loads((a / "summary.json").read_text())["metrics"] == sa["metrics"]
+    # Resuming with other settings would mix two runs' episodes: refused, nothing written.
+    kept = (a / "episodes.jsonl").read_text()
+    assert _evaluate(a, "--set", "idm.cruise_speed_mps=20") == 2
+    assert _evaluate(a, "--max-steps", "30") == 2
+    assert (a / "episodes.jsonl").read_text() == kept
+
+
+def test_resume_into_another_runs_folder_names_the_difference(tmp_path, capsys):
+    out = tmp_path / "a"
+    assert main(["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
+                 "--no-progress", "--out", str(out)]) == 0
+    assert json.loads((out / "run.json").read_text())["stack"] == "idm"
+    capsys.readouterr()
+    rc = main(["evaluate", "--stack", "mpc-gt", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
+               "--no-progress", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "holds episodes of another run: stack ('idm' -> 'mpc-gt')" in err[0], err
 
 
 def test_console_script_exit_code(tmp_path):
