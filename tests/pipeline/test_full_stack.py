@@ -145,5 +145,5 @@ def test_full_stack_with_lane_snap_plans_around_lane_centred_cars():
         assert len(ys)
         return np.abs((ys + 2.0) % 4.0 - 2.0)  # distance from the nearest lane centre [m]
 
-    assert (lane_offsets(("perception.lane_snap_m=2",)) < 0.05).all()
-    assert (lane_offsets(()) > 0.5).all()  # without it the planner sees the reported offset
+    assert (lane_offsets(()) < 0.05).all()  # the default: 2 m
+    assert (lane_offsets(("perception.lane_snap_m=0",)) > 0.5).all()  # off: the planner sees the reported offset
