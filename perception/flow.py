@@ -52,8 +52,9 @@ def gru_constant_hidden(owner: nn.Module, gru: nn.GRUCell, x: torch.Tensor, key:
         rows = gru.bias_ih + torch.cat([gh[:, : 2 * C], torch.zeros_like(h)], dim=1)  # input bias + hidden r, z
         return rows, gh[:, 2 * C:].contiguous(), h, gru.weight_ih.t().contiguous()
 
-    rows, h_n, h, w_t = cached_on_parameters(owner, ("gru", key, x.shape[0]),
-                                             tuple(params) + (gru.weight_ih, gru.bias_ih, gru.weight_hh, gru.bias_hh), build)
+    rows, h_n, h, w_t = cached_on_parameters(
+        owner, ("gru", key, x.shape[0]), lambda: tuple(params) + (gru.weight_ih, gru.bias_ih, gru.weight_hh, gru.bias_hh),
+        build)
     gi = torch.addmm(rows, x, w_t)
     r, z = torch.sigmoid(gi[:, : 2 * C]).chunk(2, dim=1)
     n = torch.tanh(torch.addcmul(gi[:, 2 * C:], r, h_n))

@@ -40,7 +40,7 @@ def decode_boxes(code: torch.Tensor) -> torch.Tensor:
 class ObjectFlowEnhancement(nn.Module):
     """Object queries cross-attend to the flow units covering their projected sampling points.
 
-    Units: tokens (B, L U, C); col_units: per level (B, N w_l) unit id per ring column (-1 none).
+    Units: tokens (B, L U, C); covered (B, M, L U) from `covered_units`.
     A query with no covered unit is left unchanged.
     """
 
@@ -73,20 +73,23 @@ class ObjectFlowEnhancement(nn.Module):
         return query + self.out(out)
 
 
-def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, col_units: dict[int, torch.Tensor], *,
-                  image_width: int, num_cameras: int, num_units: int, num_queries: int) -> torch.Tensor:
+def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, unit_hits: dict[int, torch.Tensor], *,
+                  image_width: int, num_cameras: int, num_queries: int) -> torch.Tensor:
     """Which flow units cover a query's projected points: (B, M, L U) bool over the flow levels.
 
-    uv (B, M P, 2) [pixels] in camera cam (B, M P), valid (B, M P); col_units[level] (B, N w_l).
+    uv (B, M P, 2) [pixels] in camera cam (B, M P), valid (B, M P); unit_hits[level] (B, N w_l + 1, U)
+    one-hot unit per ring column, its last row all False (PartitionGeometry.col_unit_hits).
     """
-    B = uv.shape[0]
-    ids = torch.arange(num_units)
+    B, MP = cam.shape
     masks = []
-    for _, cu in sorted(col_units.items()):
-        w = cu.shape[1] // num_cameras
-        col = torch.floor(uv[..., 0] * w / image_width).long().clamp_(0, w - 1) + cam * w  # ring column
-        unit = torch.gather(cu, 1, col).masked_fill_(~valid, -1)  # (B, M P), -1: no unit
-        masks.append((unit.view(B, num_queries, -1, 1) == ids).any(2))
+    for _, table in sorted(unit_hits.items()):
+        W, U = table.shape[1] - 1, table.shape[2]
+        w = W // num_cameras
+        # Truncation is the floor here: valid points have uv >= 0; the others go to the empty row.
+        col = (uv[..., 0] * (w / image_width)).long().clamp_(0, w - 1).add_(cam, alpha=w)  # ring column
+        col = torch.where(valid, col, W)
+        hits = torch.gather(table, 1, col[..., None].expand(B, MP, U))  # (B, M P, U)
+        masks.append(hits.view(B, num_queries, -1, U).any(2))
     return masks[0] if len(masks) == 1 else torch.cat(masks, dim=-1)
 
 
@@ -167,8 +170,8 @@ class DecoderLayer(nn.Module):
         query = query + self.sample_proj(self.norm2(agg))
 
         if self.enhance is not None and (ctx.get("flow_tokens") is not None or flow_kv is not None):
-            covered = covered_units(uv_sel[:, -1], cam[:, -1], any_valid[:, -1], ctx["col_units"], image_width=W_img,
-                                    num_cameras=N, num_units=ctx["num_units"], num_queries=M)
+            covered = covered_units(uv_sel[:, -1], cam[:, -1], any_valid[:, -1], ctx["unit_hits"], image_width=W_img,
+                                    num_cameras=N, num_queries=M)
             query = self.enhance(query, ctx.get("flow_tokens"), covered, kv=flow_kv)
 
         query = query + self.ffn(query)

@@ -39,8 +39,8 @@ class FrameState:
 
     feats: per level (B, N, C, h, w) FPN maps; flats: the same channels-last, (B N h w, C);
     tokens: (B, L, 2, Kh, R, C) flow-unit row tokens of the L flow levels (None for the baseline);
-    units: level -> (B, C, h, 2, Kh, P) aggregated units (aggregation levels only); geoms: level ->
-    PartitionGeometry; pose (B, 3) world (x, y, heading); timestamp (B,) [s]; intrinsics (B, N, 3, 3);
+    units: level -> (B, C, h, 2, Kh, P) aggregated units (aggregation levels only); rings: level ->
+    (B, C, h, N w) the flow levels' maps as camera rings; geoms: level -> PartitionGeometry; pose (B, 3) world (x, y, heading); timestamp (B,) [s]; intrinsics (B, N, 3, 3);
     extrinsics (B, N, 4, 4) ego -> camera.
     """
 
@@ -48,6 +48,7 @@ class FrameState:
     flats: tuple[torch.Tensor, ...]
     tokens: torch.Tensor | None
     units: dict[int, torch.Tensor]
+    rings: dict[int, torch.Tensor]
     geoms: dict[int, PartitionGeometry]
     pose: torch.Tensor
     timestamp: torch.Tensor
@@ -137,7 +138,7 @@ class FlowADModel(nn.Module):
         m, fl = self.config.model, self.config.flow
         feats = self.backbone(images.reshape(B * N, *images.shape[2:]))
         feats = tuple(f.reshape(B, N, *f.shape[1:]) for f in feats)
-        tokens, units_d, geoms = None, {}, {}
+        tokens, units_d, rings, geoms = None, {}, {}, {}
         if self.flow_levels:
             # One frame at inference: the same geometry in scalar float32 arithmetic and the
             # partition memoised by its integer layout (dozens of tiny tensor ops otherwise).
@@ -153,7 +154,7 @@ class FlowADModel(nn.Module):
             for lvl in self.flow_levels:
                 P = fl.unit_sizes[lvl]
                 w = feats[lvl].shape[-1]
-                ring = to_ring(feats[lvl])  # (B, C, h, N w)
+                ring = rings[lvl] = to_ring(feats[lvl])  # (B, C, h, N w)
                 if fast:
                     b_i = int(round(float(start_f * np.float32(w) / np.float32(m.image_width)))) % (N * w)
                     hi = max(1.0, math.floor(fl.max_size_scale * P))
@@ -181,7 +182,7 @@ class FlowADModel(nn.Module):
                     toks.append(unit_row_tokens(extract_units(thin, geom), fl.flow_rows))
                 geoms[lvl] = geom
             tokens = torch.stack(toks, dim=1)  # (B, L, 2, Kh, R, C)
-        return FrameState(feats, tuple(_flat(f) for f in feats), tokens, units_d, geoms, poses[:, -1], timestamp,
+        return FrameState(feats, tuple(_flat(f) for f in feats), tokens, units_d, rings, geoms, poses[:, -1], timestamp,
                           intrinsics, extrinsics)
 
     # ------------------------------------------------------------------ flow + heads over T frames
@@ -197,7 +198,7 @@ class FlowADModel(nn.Module):
         B, N = cur.feats[0].shape[:2]
         flats_cur = list(cur.flats)
         aux: dict[str, torch.Tensor] = {}
-        flow_tokens, flow_kv, col_units = None, None, {}
+        flow_tokens, flow_kv, unit_hits = None, None, {}
         if self.flow_levels:
             tok = cur.tokens  # (B, L, 2, Kh, R, C)
             Lf, R, C = tok.shape[1], tok.shape[4], tok.shape[5]
@@ -226,7 +227,7 @@ class FlowADModel(nn.Module):
                 h = cur.feats[lvl].shape[3]
                 if lvl not in self.agg_levels and delta is None:
                     continue
-                raw_ring = to_ring(cur.feats[lvl])
+                raw_ring = cur.rings[lvl]
                 fused = scatter_units(cur.units[lvl], geom, raw_ring) if lvl in self.agg_levels else raw_ring
                 if delta is not None:
                     fused = fused + scatter_tokens(delta[:, i], geom, h)
@@ -237,7 +238,7 @@ class FlowADModel(nn.Module):
                     flow_tokens = (self.unit_proj(summary.reshape(B, Lf, self.U, C)) + self.unit_embed).reshape(B, -1, C)
                 else:
                     flow_kv = self._enhancement_kv(summary.reshape(B, Lf * self.U, C))
-                col_units = {lvl: cur.geoms[lvl].col_unit for lvl in self.flow_levels}
+                unit_hits = {lvl: cur.geoms[lvl].col_unit_hits for lvl in self.flow_levels}
 
         planning = self._planning_context(cur, flats_cur, summary if self.flow_levels else None)
 
@@ -262,8 +263,7 @@ class FlowADModel(nn.Module):
             "proj": intr @ extr[..., :3, :],
             "image_size": (m.image_height, m.image_width),
             "flow_tokens": flow_tokens,
-            "col_units": col_units,
-            "num_units": self.U,
+            "unit_hits": unit_hits,
         }
         if T != m.num_frames:
             raise ValueError(f"decode needs {m.num_frames} frames (model.num_frames), got {T}")
@@ -291,19 +291,19 @@ class FlowADModel(nn.Module):
         kv linear, so the composition is one linear map of the summary (B, L U, C) plus a
         per-unit constant, folded once and cached until a parameter changes (one matrix product
         per frame instead of 1 + layers). Returns per layer (B, L U, 2C)."""
-        kvs = [layer.enhance.kv for layer in self.layers]
+        kvs = lambda: [layer.enhance.kv for layer in self.layers]
 
         def build():
-            w_kv = torch.cat([lin.weight for lin in kvs])  # (layers 2C, C)
-            b_kv = torch.cat([lin.bias for lin in kvs])
+            w_kv = torch.cat([lin.weight for lin in kvs()])  # (layers 2C, C)
+            b_kv = torch.cat([lin.bias for lin in kvs()])
             w = w_kv @ self.unit_proj.weight  # (layers 2C, C)
             const = (self.unit_embed + self.unit_proj.bias) @ w_kv.t() + b_kv  # (L, U, layers 2C)
             return w, const.reshape(-1, w.shape[0])
 
-        params = (self.unit_proj.weight, self.unit_proj.bias, self.unit_embed) + tuple(
-            p for lin in kvs for p in (lin.weight, lin.bias))
+        params = lambda: (self.unit_proj.weight, self.unit_proj.bias, self.unit_embed) + tuple(
+            p for lin in kvs() for p in (lin.weight, lin.bias))
         w, const = cached_on_parameters(self, "enhancement_kv", params, build)
-        return list((F.linear(summary, w) + const).chunk(len(kvs), dim=-1))
+        return list((F.linear(summary, w) + const).chunk(len(self.layers), dim=-1))
 
     def _planning_context(self, cur: FrameState, flats_cur: list[torch.Tensor], summary: torch.Tensor | None) -> dict[str, Any]:
         """Scene features a learned ego planner reads (region-level enhancement, paper 3.3).

@@ -46,7 +46,9 @@ class PartitionGeometry:
     Derived once here for `extract_units` / the scatters (they run every frame on a memoised
     geometry): sample_i0 / sample_i1 (B, 2 Kh P) long ring columns either side of each sample,
     sample_frac (B, 2 Kh P) float weight of i1, whole_columns (all fractions 0: a plain gather),
-    col_covered (B, W) bool where a unit covers the column, col_weight the same as float.
+    col_covered (B, W) bool where a unit covers the column, col_weight the same as float,
+    col_unit_hits (B, W + 1, 2 Kh) bool one-hot of col_unit with an all-False row W (for points
+    that fall on no view: the object enhancement's covered-unit lookup).
     """
 
     boundary: torch.Tensor
@@ -61,6 +63,7 @@ class PartitionGeometry:
     whole_columns: bool
     col_covered: torch.Tensor
     col_weight: torch.Tensor
+    col_unit_hits: torch.Tensor
 
 
 def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_right: torch.Tensor, *,
@@ -101,7 +104,13 @@ def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_rig
     i0 = torch.remainder(x0.long(), W)
     return PartitionGeometry(boundary.long(), size_left.long(), size_right.long(), sample_pos, col_index, col_unit,
                              i0, torch.remainder(i0 + 1, W), frac, bool((frac == 0).all()), covered,
-                             covered.to(torch.float32))
+                             covered.to(torch.float32), column_unit_hits(col_unit, 2 * Kh))
+
+
+def column_unit_hits(col_unit: torch.Tensor, num_units: int) -> torch.Tensor:
+    """col_unit (B, W) long (-1: no unit) -> (B, W + 1, num_units) bool one-hot rows, row W all False."""
+    hits = col_unit[..., None] == torch.arange(num_units)
+    return torch.cat([hits, hits.new_zeros(hits.shape[0], 1, num_units)], dim=1)
 
 
 def extract_units(ring: torch.Tensor, geom: PartitionGeometry) -> torch.Tensor:
@@ -184,18 +193,34 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> 
     return (w @ vh).transpose(1, 2).reshape(S, Lq, D)
 
 
+# Bumped whenever any module registers a parameter (also when one replaces another, e.g.
+# `module.weight = nn.Parameter(...)`), so a cache entry never outlives the parameters it names.
+_parameter_registrations = [0]
+
+
+def _count_parameter_registration(module, name, param):
+    _parameter_registrations[0] += 1
+
+
+nn.modules.module.register_module_parameter_registration_hook(_count_parameter_registration)
+
+
 def cached_on_parameters(owner: nn.Module, key: object, params, build):
-    """`build()` (run without grad) cached on `owner` under `key` until any of `params` changes
-    (in-place update or new storage): inference-time products of parameters, e.g. fused
-    projection weights, computed once instead of every frame."""
-    version = tuple((p._version, p.data_ptr()) for p in params)
+    """`build()` (run without grad) cached on `owner` under `key` until any of the parameters it
+    is derived from changes (in-place update, new storage, or a parameter registered anywhere):
+    inference-time products of parameters, e.g. fused projection weights, computed once instead
+    of every frame. params: those parameters, or a function returning them (called on a miss
+    only, so a hit costs no module attribute lookups: this runs several times per frame)."""
     cache = owner.__dict__.setdefault("_parameter_cache", {})
     hit = cache.get(key)
-    if hit is None or hit[0] != version:
-        with torch.no_grad():
-            hit = (version, build())
-        cache[key] = hit
-    return hit[1]
+    if (hit is not None and hit[0] == _parameter_registrations[0]
+            and all(p._version == v and p.data_ptr() == d for p, v, d in hit[1])):
+        return hit[2]
+    ps = tuple(params() if callable(params) else params)
+    with torch.no_grad():
+        value = build()
+    cache[key] = (_parameter_registrations[0], tuple((p, p._version, p.data_ptr()) for p in ps), value)
+    return value
 
 
 class MultiHeadAttention(nn.Module):
@@ -215,18 +240,20 @@ class MultiHeadAttention(nn.Module):
         # Inference with shared inputs: one matrix product for the projections that share an
         # input (same weights, concatenated once and cached until the parameters change).
         if q is k:
-            w, b = self._fused("qk", (self.q, self.k))
+            w, b = self._fused("qk")
             qq, kk = F.linear(q, w, b).chunk(2, dim=-1)
             vv = self.v(v)
         else:
-            w, b = self._fused("kv", (self.k, self.v))
+            w, b = self._fused("kv")
             qq = self.q(q)
             kk, vv = F.linear(k, w, b).chunk(2, dim=-1)
         return self.out(attention(qq, kk, vv, self.heads))
 
-    def _fused(self, name: str, layers: tuple[nn.Linear, ...]) -> tuple[torch.Tensor, torch.Tensor]:
-        return cached_on_parameters(self, name, [p for lin in layers for p in (lin.weight, lin.bias)],
-                                    lambda: (torch.cat([lin.weight for lin in layers]), torch.cat([lin.bias for lin in layers])))
+    def _fused(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """The concatenated weight and bias of the projections named by `name` ("qk" or "kv")."""
+        layers = lambda: [getattr(self, c) for c in name]
+        return cached_on_parameters(self, name, lambda: [p for lin in layers() for p in (lin.weight, lin.bias)],
+                                    lambda: (torch.cat([lin.weight for lin in layers()]), torch.cat([lin.bias for lin in layers()])))
 
 
 class LocalAggregation(nn.Module):

@@ -276,3 +276,44 @@ def test_anchor_jitter_rejects_bad_values(bad):
     cfg = PerceptionConfig()
     with pytest.raises(ConfigError, match="train.anchor_jitter_m"):
         dataclasses.replace(cfg.train, anchor_jitter_m=bad).validate()
+
+
+def test_covered_units_match_a_per_point_lookup():
+    from perception.heads import covered_units
+    from perception.partition import column_unit_hits
+
+    torch.manual_seed(0)
+    B, M, P, N, w, U, width = 2, 5, 4, 6, 4, 6, 128
+    col_unit = torch.randint(-1, U, (B, N * w))
+    uv = torch.rand(B, M * P, 2) * torch.tensor([width, 64.0])
+    cam = torch.randint(0, N, (B, M * P))
+    valid = torch.rand(B, M * P) > 0.3
+    got = covered_units(uv, cam, valid, {3: column_unit_hits(col_unit, U)}, image_width=width, num_cameras=N,
+                        num_queries=M)
+    want = torch.zeros(B, M, U, dtype=torch.bool)
+    for b in range(B):
+        for i in range(M * P):
+            unit = int(col_unit[b, int(cam[b, i]) * w + int(uv[b, i, 0] * w // width)])
+            if valid[b, i] and unit >= 0:
+                want[b, i // P, unit] = True
+    assert torch.equal(got, want) and want.any() and not want.all()
+
+
+def test_fused_projection_cache_follows_in_place_updates_and_replaced_parameters():
+    from perception.partition import MultiHeadAttention, attention
+
+    torch.manual_seed(0)
+    attn = MultiHeadAttention(16, 4)
+    x = torch.randn(3, 5, 16)
+
+    def reference():
+        return attn.out(attention(attn.q(x), attn.k(x), attn.v(x), 4))
+
+    with torch.no_grad():
+        assert torch.allclose(attn(x, x, x), reference(), atol=1e-6)  # fused q/k path, now cached
+        attn.k.weight.mul_(2.0)  # in place (an optimiser step, load_state_dict)
+        assert torch.allclose(attn(x, x, x), reference(), atol=1e-6)
+        attn.q.weight = torch.nn.Parameter(torch.randn(16, 16))  # a new parameter object
+        assert torch.allclose(attn(x, x, x), reference(), atol=1e-6)
+        attn.k = torch.nn.Linear(16, 16)  # a new module
+        assert torch.allclose(attn(x, x, x), reference(), atol=1e-6)
