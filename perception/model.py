@@ -232,7 +232,8 @@ class FlowADModel(nn.Module):
                 if delta is not None:
                     fused = fused + scatter_tokens(delta[:, i], geom, h)
                 flats_cur[lvl] = _ring_flat(fused, N)
-            summary = tok.mean(dim=4) + sum(p.mean(dim=4) for p in preds)  # (B, L, 2, Kh, C)
+            # Row means of the observed and predicted tokens, summed (one mean of the sum).
+            summary = sum(preds, tok).mean(dim=4)  # (B, L, 2, Kh, C)
             if self.enhancement:
                 if torch.is_grad_enabled():
                     flow_tokens = (self.unit_proj(summary.reshape(B, Lf, self.U, C)) + self.unit_embed).reshape(B, -1, C)
