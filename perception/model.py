@@ -40,8 +40,9 @@ class FrameState:
     feats: per level (B, N, C, h, w) FPN maps; flats: the same channels-last, (B N h w, C);
     tokens: (B, L, 2, Kh, R, C) flow-unit row tokens of the L flow levels (None for the baseline);
     units: level -> (B, C, h, 2, Kh, P) aggregated units (aggregation levels only); rings: level ->
-    (B, C, h, N w) the flow levels' maps as camera rings; geoms: level -> PartitionGeometry; pose (B, 3) world (x, y, heading); timestamp (B,) [s]; intrinsics (B, N, 3, 3);
-    extrinsics (B, N, 4, 4) ego -> camera.
+    (B, C, h, N w) the flow levels' maps as camera rings; geoms: level -> PartitionGeometry; pose
+    (B, 3) world (x, y, heading); timestamp (B,) [s]; intrinsics (B, N, 3, 3); extrinsics
+    (B, N, 4, 4) ego -> camera.
     """
 
     feats: tuple[torch.Tensor, ...]
