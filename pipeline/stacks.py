@@ -74,9 +74,11 @@ class PerceptionStackConfig:
     # attached to their tracks) or "tracker" (constant velocity from the Kalman state).
     forecast_source: str = "perception"
     # Added to every perceived obstacle's length / width before planning [m]: room for the
-    # perception's position error, which the MPC's margins (tuned on ground truth) do not have.
-    obstacle_inflation_long_m: float = 0.0
-    obstacle_inflation_lat_m: float = 0.0
+    # perception's position error, which the MPC's margins (tuned on ground truth) do not have
+    # (cars within 10 m are reported 2-4 m too far). With the lane prior below, 1 m each took
+    # `full` from 0.250 to 0.138 collisions on the 80-episode suite (alone: 0.338 -> 0.312).
+    obstacle_inflation_long_m: float = 1.0
+    obstacle_inflation_lat_m: float = 1.0
     # Map prior [m]: a detection within this lateral distance of its closest lane's centre line
     # (by position and heading, from the map the planner also uses) is moved onto it, forecasts
     # with it; 0 = off. The detector's anchor columns sit on lane centres in the ego frame, so
