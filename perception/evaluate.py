@@ -74,20 +74,12 @@ def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", se
                                  max_frames_per_episode=max_frames_per_episode, progress=progress, feedback=feedback)
     det = detection_metrics(frames, max_range_m)
     mot = motion_metrics(frames, max_range_m)
-    columns = _anchor_columns(model)
+    columns = model.anchor_columns()
     return {"detection": det, "motion": mot, "diagnostics": _diagnostics(frames, columns),
             "per_scenario": per_scenario_metrics(frames, episodes, max_range_m, max_frames_per_episode,
                                                  anchor_columns=columns),
             "eval": {"split": split, "episodes": [e.name for e in episodes], "frames": len(frames),
                      "max_range_m": max_range_m, "score_threshold": score_threshold, "seed": seed, "feedback": feedback}}
-
-
-def _anchor_columns(model: FlowADModel) -> tuple[float, float] | None:
-    """(spacing, origin) [m] of the detector's anchor columns: linspace(-anchor_y_range_m,
-    anchor_y_range_m, anchor_grid[1]) as FlowADModel._initial_boxes lays them out (the even rows
-    when staggered); None with a single column."""
-    m = model.config.model
-    return (2 * m.anchor_y_range_m / (m.anchor_grid[1] - 1), -m.anchor_y_range_m) if m.anchor_grid[1] > 1 else None
 
 
 def _diagnostics(frames: list[FrameDetections], columns: tuple[float, float] | None) -> dict[str, Any]:

@@ -130,6 +130,13 @@ class FlowADModel(nn.Module):
         boxes[:, 8] = m.anchor_speed_mps
         return boxes
 
+    def anchor_columns(self) -> tuple[float, float] | None:
+        """(spacing, origin) [m] of the anchor columns `_initial_boxes` lays out (the even rows
+        when staggered): lateral offsets origin + k * spacing; None with a single column."""
+        m = self.config.model
+        gy = m.anchor_grid[1]
+        return (2 * m.anchor_y_range_m / (gy - 1), -m.anchor_y_range_m) if gy > 1 else None
+
     # ------------------------------------------------------------------ per-frame encoding
     def encode_frame(self, images: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
                      poses: torch.Tensor, timestamp: torch.Tensor) -> FrameState:

@@ -170,6 +170,8 @@ def test_staggered_anchor_rows_sit_between_the_lanes():
     cfg = PerceptionConfig()
     plain = FlowADModel(cfg).init_boxes.detach()[:49, :2].reshape(7, 7, 2)
     assert torch.allclose(plain[:, :, 1], torch.linspace(-12, 12, 7).expand(7, 7), atol=1e-5)  # lane centres
+    spacing, origin = FlowADModel(cfg).anchor_columns()  # what the open-loop diagnostic assumes
+    assert torch.allclose(plain[0, :, 1], origin + spacing * torch.arange(7.0), atol=1e-5)
     stag = FlowADModel(cfg.replace(model=dataclasses.replace(cfg.model, anchor_stagger=True)))
     y = stag.init_boxes.detach()[:49, 1].reshape(7, 7)
     assert torch.allclose(y[0::2], plain[0::2, :, 1])
