@@ -52,6 +52,11 @@ class ModelConfig:
     # between lanes but 0.57 m lane-centred and worse within 10 m, and `full` collided more
     # (0.51 vs 0.38). Off by default.
     anchor_stagger: bool = False
+    # Anchor rows at x = sign(u) |u|^p 0.9 range for u evenly spaced in [-1, 1]. p = 1: evenly
+    # (every 15 m with 7 rows); p > 1 packs the rows near the ego. A car 5 m from every anchor
+    # projects onto a different part of the images when it is near, so near rows matter most
+    # for the keypoint sampling -- and near cars are the ones the planner must place right.
+    anchor_x_power: float = 1.0
 
     def validate(self) -> None:
         _check(self.image_height % 32 == 0 and self.image_width % 32 == 0, "model.image_height/width",
@@ -67,6 +72,7 @@ class ModelConfig:
         _check(self.num_decoder_layers >= 1, "model.num_decoder_layers", "must be >= 1")
         _check(self.motion_modes >= 1 and self.motion_steps >= 1, "model.motion_modes", "must be >= 1")
         _check(self.detection_range_m > 0, "model.detection_range_m", "must be > 0")
+        _check(math.isfinite(self.anchor_x_power) and self.anchor_x_power > 0, "model.anchor_x_power", "must be finite and > 0")
 
 
 @dataclass(frozen=True)

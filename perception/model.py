@@ -103,7 +103,8 @@ class FlowADModel(nn.Module):
         self._geom_cache: dict[tuple[int, int, int, int], PartitionGeometry] = {}
 
     def _initial_boxes(self) -> torch.Tensor:
-        """Anchors on a grid: `anchor_grid[0]` rows along x over +-0.9 detection range, and
+        """Anchors on a grid: `anchor_grid[0]` rows along x over +-0.9 detection range (spaced
+        by `anchor_x_power`, evenly at 1), and
         `anchor_grid[1]` columns along y over +-anchor_y_range_m (with the default 7 columns over
         +-12 m these sit on the lane centres -12, -8, ..., 12 m around the ego); remaining
         queries random; with `anchor_stagger` odd rows sit half a column to the left (between the
@@ -112,7 +113,8 @@ class FlowADModel(nn.Module):
         m = self.config.model
         gx, gy = m.anchor_grid
         g = torch.Generator().manual_seed(0)
-        xs = torch.linspace(-0.9, 0.9, gx) * m.detection_range_m if gx > 1 else torch.zeros(1)
+        u = torch.linspace(-1.0, 1.0, gx) if gx > 1 else torch.zeros(1)
+        xs = u.sign() * u.abs().pow(m.anchor_x_power) * 0.9 * m.detection_range_m
         ys = torch.linspace(-1, 1, gy) * m.anchor_y_range_m if gy > 1 else torch.zeros(1)
         grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1)  # (gx, gy, 2)
         if m.anchor_stagger and gy > 1:

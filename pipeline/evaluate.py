@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pipeline.config import ConfigError, apply_overrides, from_dict, read_toml, to_dict
+from pipeline.config import ConfigError, apply_overrides, from_dict, parse_override, read_toml, to_dict
 from pipeline.results import EpisodeLog, episode_key, episode_summary, episode_trace, summarize, write_json
 from pipeline.stacks import StackConfig, build_stack, validate_stack_name
 from sims.runner import run_episode
@@ -63,7 +63,12 @@ def load_stack_config(path: Path | None, overrides: tuple[str, ...]) -> StackCon
     try:
         return from_dict(StackConfig, data)
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}" if path is not None and str(path) not in str(exc) else str(exc)) from None
+        message = str(exc)
+        # Name where the bad value came from: a --set override, else the stack file.
+        overridden = [key for key in (".".join(parse_override(t)[0]) for t in overrides) if key in message]
+        if overridden:
+            raise ConfigError(f"{message} (from --set {overridden[0]})") from None
+        raise ConfigError(f"{path}: {message}" if path is not None and str(path) not in message else message) from None
 
 
 def _merge(base: dict, top: dict) -> dict:

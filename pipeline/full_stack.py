@@ -64,13 +64,14 @@ def detections_to_world(dets, ego) -> list[Detection]:
     return out
 
 
-def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float) -> list[Detection]:
+def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float, min_score: float = 0.0) -> list[Detection]:
     """Detections within max_offset_m [m] of their closest lane's centre line (closest by
     position and heading; `road` is the sims.roads.RoadMap) moved sideways onto it, their
-    forecasts shifted by the same vector; the others unchanged."""
+    forecasts shifted by the same vector; the others unchanged. Detections scored below
+    min_score are left as they are (the tracker ignores them: no lane search for them)."""
     out = []
     for det in detections:
-        if not det.is_finite():  # the tracker drops it and records why
+        if not det.is_finite() or det.score < min_score:  # the tracker drops it (and says why)
             out.append(det)
             continue
         xy = np.array([det.x, det.y])
@@ -177,7 +178,7 @@ class FullStackAgent(PlannerAgent):
         detections = detections_to_world(dets, obs.ego) if dets is not None else []
         pc = self.config.perception
         if pc.lane_snap_m > 0 and detections:
-            detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m)
+            detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m, self.tracker.config.score_threshold)
         self.tracker_state, report = self.tracker.step(self.tracker_state, detections, obs.dt_s)
         events.extend(f"tracker:{e}" for e in report.events if e != "no_detections" or dets is not None)
         run = self.config.run

@@ -166,6 +166,19 @@ def test_gru_with_constant_hidden_equals_grucell_and_follows_parameter_changes()
         assert torch.allclose(got, gru(x, h.expand(5, 8)), atol=1e-6)
 
 
+def test_anchor_x_power_packs_the_rows_near_the_ego():
+    cfg = PerceptionConfig()
+    even = FlowADModel(cfg).init_boxes.detach()[:49, 0].reshape(7, 7)[:, 0]
+    assert torch.allclose(even, torch.tensor([-45.0, -30, -15, 0, 15, 30, 45]), atol=1e-4)
+    packed = FlowADModel(cfg.replace(model=dataclasses.replace(cfg.model, anchor_x_power=1.5)))
+    x = packed.init_boxes.detach()[:49, 0].reshape(7, 7)[:, 0]
+    # u = k / 3: 45 * (1/3)^1.5 = 8.66 m, 45 * (2/3)^1.5 = 24.49 m; the outer rows stay at +-45 m.
+    assert torch.allclose(x, torch.tensor([-45.0, -24.495, -8.660, 0, 8.660, 24.495, 45]), atol=1e-3)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="model.anchor_x_power"):
+            cfg.replace(model=dataclasses.replace(cfg.model, anchor_x_power=bad)).validate()
+
+
 def test_staggered_anchor_rows_sit_between_the_lanes():
     cfg = PerceptionConfig()
     plain = FlowADModel(cfg).init_boxes.detach()[:49, :2].reshape(7, 7, 2)

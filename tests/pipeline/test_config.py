@@ -77,3 +77,15 @@ def test_shipped_stack_config_loads(tmp_path):
     bad.write_text("[idm\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load(StackConfig, bad)
+
+
+def test_stack_errors_name_where_the_bad_value_came_from(tmp_path):
+    from pipeline.evaluate import load_stack_config
+
+    with pytest.raises(ConfigError, match=r"lane_snap_m .*\(from --set perception.lane_snap_m\)$"):
+        load_stack_config(None, ("perception.lane_snap_m=-1",))
+    bad = tmp_path / "stack.toml"
+    bad.write_text("[perception]\nlane_snap_m = -1\n")
+    with pytest.raises(ConfigError, match=r"^.*stack.toml: perception.lane_snap_m") as err:
+        load_stack_config(bad, ())
+    assert "--set" not in str(err.value)

@@ -126,6 +126,8 @@ def test_lane_snap_moves_detections_onto_the_closest_lane_centre():
     assert c is nan  # left for the tracker to drop and record
     (kept,) = snap_to_lane_centres([between], road, 1.0)  # further than 1 m from every centre
     assert kept is between
+    (faint,) = snap_to_lane_centres([near], road, 2.0, min_score=0.95)  # the tracker ignores it
+    assert faint is near
 
 
 def test_full_stack_with_lane_snap_plans_around_lane_centred_cars():
