@@ -242,3 +242,40 @@ def lateral_column_bias(frames: list[FrameDetections], column_spacing_m: float, 
     return {"matched": int(len(gt_y)), "column_spacing_m": column_spacing_m, "column_origin_m": column_origin_m,
             "gt_offset_mean_m": mean(off(gt_y)), "pred_offset_mean_m": mean(off(pred_y)),
             "between_columns": part(between), "on_columns": part(~between)}
+
+
+def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0, 50.0),
+                    score_threshold: float = 0.3, match_radius_m: float = 2.0) -> dict[str, Any]:
+    """How often a ground-truth car is found, by its range from the ego. Per frame, each truth is
+    matched greedily (nearest pairs first, one detection per truth) to a detection with score >=
+    score_threshold whose centre lies within match_radius_m [m]. Returns {"<lo>-<hi> m": {n,
+    recall, centre_error_median_m}} for the range bins [lo, hi). Near cars are the ones a planner
+    must place right; the range-averaged AP hides them. A diagnostic, not a metrics.md metric."""
+    found: list[tuple[float, float]] = []  # (range, centre error or inf)
+    for f in frames:
+        if not len(f.gt_boxes):
+            continue
+        pred = f.pred_boxes[f.pred_scores >= score_threshold]
+        rng = np.hypot(f.gt_boxes[:, 0], f.gt_boxes[:, 1])
+        err = np.full(len(f.gt_boxes), np.inf)
+        if len(pred):
+            d = np.hypot(f.gt_boxes[:, None, 0] - pred[None, :, 0], f.gt_boxes[:, None, 1] - pred[None, :, 1])
+            gi, pi = np.unravel_index(np.argsort(d, axis=None), d.shape)
+            used_g, used_p = set(), set()
+            for g, q in zip(gi, pi):
+                if d[g, q] > match_radius_m:
+                    break
+                if g in used_g or q in used_p:
+                    continue
+                used_g.add(g)
+                used_p.add(q)
+                err[g] = d[g, q]
+        found.extend(zip(rng.tolist(), err.tolist()))
+    arr = np.asarray(found, float).reshape(-1, 2)
+    out = {}
+    for lo, hi in zip(range_bins_m[:-1], range_bins_m[1:]):
+        m = (arr[:, 0] >= lo) & (arr[:, 0] < hi)
+        hit = arr[m, 1][np.isfinite(arr[m, 1])]
+        out[f"{lo:g}-{hi:g} m"] = {"n": int(m.sum()), "recall": float(len(hit) / m.sum()) if m.any() else None,
+                                   "centre_error_median_m": float(np.median(hit)) if len(hit) else None}
+    return out

@@ -82,7 +82,8 @@ class Track:
 class TrackerConfig:
     """gate_m: largest centre distance for a match [m] (or, with use_mahalanobis, the chi-square
     gate on the 2-D position innovation); min_hits: matches before a track is reported;
-    max_age: frames a track coasts unmatched before it dies; score_threshold: detections below
+    max_age: frames a track coasts unmatched before it dies (coast_by_hits: at most as many as it
+    was matched); score_threshold: detections below
     are ignored; duplicate_radius_m: detections closer than this to a higher-scored one are
     duplicates; measure_velocity: the detections' velocities are measurements too (False: after
     a track's birth, which starts from the detection's velocity with a wide prior, the filter
@@ -92,7 +93,7 @@ class TrackerConfig:
     use_mahalanobis: bool = False
     mahalanobis_gate: float = 9.21  # chi2(2 dof) at 99%
     min_hits: int = 2
-    max_age: int = 3
+    max_age: int = 8
     score_threshold: float = 0.35
     duplicate_radius_m: float = 1.0
     accel_noise_mps2: float = 2.0
@@ -100,7 +101,16 @@ class TrackerConfig:
     velocity_noise_mps: float = 1.5
     size_smoothing: float = 0.3
     yaw_smoothing: float = 0.5
-    measure_velocity: bool = True
+    # The defaults (velocity from positions, coasting up to 8 frames but no longer than a track
+    # was seen) were measured in closed loop, `full` on the 80 seeded episodes of the suite:
+    # 8 collisions against 11 with the detector's velocities and max_age 3 (results/full_trk_v1
+    # vs results/full_snap2_infl1). The detector's velocities (mAVE ~3 m/s) left crossing cars at
+    # the roundabout with a near-zero velocity; with them and the longer coasting: 15 collisions.
+    measure_velocity: bool = False
+    # A track coasts at most as many frames as it was matched (and at most max_age): a car seen
+    # for 1 s survives a detection gap at a camera seam, a two-frame false positive does not
+    # linger in front of the planner for max_age frames.
+    coast_by_hits: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
@@ -229,7 +239,7 @@ class Tracker:
         for i, tr in enumerate(predicted):
             if i in matched_tracks:
                 continue
-            if tr.misses + 1 > cfg.max_age:
+            if tr.misses + 1 > (min(cfg.max_age, tr.hits) if cfg.coast_by_hits else cfg.max_age):
                 died.append(tr.track_id)
                 continue
             # Coasting: the detection's forecast is stale, so the planner falls back to constant velocity.

@@ -116,3 +116,20 @@ def test_lateral_column_bias_detects_snapping_to_anchor_columns():
     assert res["on_columns"] == {"n": 1, "lateral_error_m": pytest.approx(0.2)}
     low = FrameDetections(snapped.pred_boxes, np.array([0.1, 0.1, 0.1]), gt)  # below the score threshold
     assert lateral_column_bias([low], 4.0)["matched"] == 0
+
+
+def test_recall_by_range_counts_each_truth_once_per_range_bin():
+    from perception.metrics import recall_by_range
+
+    def box(x, y):
+        return [x, y, 0.75, 5, 2, 1.5, 0, 0, 0]
+
+    gt = np.array([box(6, 0), box(7, 2.5), box(15, 4), box(40, 0)])
+    # One detection between the two near cars (1.0 and 1.5 m away): it finds the closer one only.
+    # The 15 m car is found 0.5 m off; the far one is missed; a faint detection does not count.
+    pred = np.array([box(6, 1.0), box(15.5, 4), box(40, 0)])
+    res = recall_by_range([FrameDetections(pred, np.array([0.9, 0.9, 0.1]), gt)])
+    assert res["0-10 m"] == {"n": 2, "recall": 0.5, "centre_error_median_m": pytest.approx(1.0)}
+    assert res["10-20 m"] == {"n": 1, "recall": 1.0, "centre_error_median_m": pytest.approx(0.5)}
+    assert res["20-30 m"] == {"n": 0, "recall": None, "centre_error_median_m": None}
+    assert res["30-50 m"] == {"n": 1, "recall": 0.0, "centre_error_median_m": None}

@@ -42,6 +42,18 @@ def test_track_dies_after_max_age_and_coasts_before():
     assert "no_detections" in reports[-1].events
 
 
+def test_coast_by_hits_lets_a_short_track_die_first():
+    long_seen = [[_det(1.0 * k, 0.0), *([_det(1.0 * k, 20.0)] if k >= 4 else [])] for k in range(6)]
+    gap = long_seen + [[] for _ in range(3)]  # then nothing for 3 frames
+    cfg = TrackerConfig(max_age=8, coast_by_hits=True)
+    _, state, reports = _run(gap, cfg)
+    # The track matched 6 times coasts on; the one matched twice died after its second miss.
+    assert [(t.hits, t.misses) for t in state.tracks] == [(6, 3)]
+    assert any(r.died for r in reports)
+    _, state, _ = _run(gap, TrackerConfig(max_age=8, coast_by_hits=False))  # without: both coast up to max_age
+    assert sorted((t.hits, t.misses) for t in state.tracks) == [(2, 3), (6, 3)]
+
+
 def test_heading_wraps_around_pi():
     frames = [[_det(0.0, 0.0, vx=-10.0, yaw=np.pi - 0.05 if k % 2 else -np.pi + 0.05)] for k in range(6)]
     _, state, _ = _run(frames)
@@ -78,8 +90,9 @@ def test_velocity_from_positions_when_detection_velocity_is_not_measured():
     # Detections move at 10 m/s but report 0 m/s: measured, the filter is pulled toward the bad
     # velocity; not measured, it follows the positions.
     frames = [[_det(1.0 * k, 0.0, vx=0.0)] for k in range(15)]
-    _, measured, _ = _run(frames)
+    _, measured, _ = _run(frames, TrackerConfig(measure_velocity=True))
     _, from_positions, _ = _run(frames, TrackerConfig(measure_velocity=False))
-    (a,), (b,) = Tracker.reported(measured), Tracker.reported(from_positions)
+    # Measured, the pull can cost a match and leave a coasting second track: compare the longest.
+    a, b = (max(Tracker.reported(s), key=lambda t: t.hits) for s in (measured, from_positions))
     assert abs(b.velocity[0] - 10.0) < 1.0 and abs(b.velocity[1]) < 0.5
     assert abs(a.velocity[0] - 10.0) > abs(b.velocity[0] - 10.0) + 1.0
