@@ -248,9 +248,12 @@ def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float,
                     score_threshold: float = 0.3, match_radius_m: float = 2.0) -> dict[str, Any]:
     """How often a ground-truth car is found, by its range from the ego. Per frame, each truth is
     matched greedily (nearest pairs first, one detection per truth) to a detection with score >=
-    score_threshold whose centre lies within match_radius_m [m]. Returns {"<lo>-<hi> m": {n,
-    recall, centre_error_median_m}} for the range bins [lo, hi). Near cars are the ones a planner
-    must place right; the range-averaged AP hides them. A diagnostic, not a metrics.md metric."""
+    score_threshold whose centre lies closer than match_radius_m [m] (strictly, as match_frames).
+    Returns {"<lo>-<hi> m": {n, recall, centre_error_median_m}} for the range bins [lo, hi) (the
+    last one closed, as _in_range keeps a truth at exactly the detection range) and the matching
+    parameters. Near cars are the ones a planner must place right; the range-averaged AP hides
+    them. Its own matching (one frame at a time, no score order) rather than match_frames': a
+    recall per truth, not a precision-recall curve. A diagnostic, not a metrics.md metric."""
     found: list[tuple[float, float]] = []  # (range, centre error or inf)
     for f in frames:
         if not len(f.gt_boxes):
@@ -263,7 +266,7 @@ def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float,
             gi, pi = np.unravel_index(np.argsort(d, axis=None), d.shape)
             used_g, used_p = set(), set()
             for g, q in zip(gi, pi):
-                if d[g, q] > match_radius_m:
+                if d[g, q] >= match_radius_m:
                     break
                 if g in used_g or q in used_p:
                     continue
@@ -272,9 +275,10 @@ def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float,
                 err[g] = d[g, q]
         found.extend(zip(rng.tolist(), err.tolist()))
     arr = np.asarray(found, float).reshape(-1, 2)
-    out = {}
-    for lo, hi in zip(range_bins_m[:-1], range_bins_m[1:]):
-        m = (arr[:, 0] >= lo) & (arr[:, 0] < hi)
+    out: dict[str, Any] = {"score_threshold": score_threshold, "match_radius_m": match_radius_m}
+    last = len(range_bins_m) - 2
+    for i, (lo, hi) in enumerate(zip(range_bins_m[:-1], range_bins_m[1:])):
+        m = (arr[:, 0] >= lo) & ((arr[:, 0] <= hi) if i == last else (arr[:, 0] < hi))
         hit = arr[m, 1][np.isfinite(arr[m, 1])]
         out[f"{lo:g}-{hi:g} m"] = {"n": int(m.sum()), "recall": float(len(hit) / m.sum()) if m.any() else None,
                                    "centre_error_median_m": float(np.median(hit)) if len(hit) else None}

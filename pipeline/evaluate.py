@@ -64,10 +64,17 @@ def load_stack_config(path: Path | None, overrides: tuple[str, ...]) -> StackCon
         return from_dict(StackConfig, data)
     except ConfigError as exc:
         message = str(exc)
-        # Name where the bad value came from: a --set override, else the stack file.
-        overridden = [key for key in (".".join(parse_override(t)[0]) for t in overrides) if key in message]
-        if overridden:
-            raise ConfigError(f"{message} (from --set {overridden[0]})") from None
+        # Name where the bad value came from: if the file alone loads, the --set overrides did it.
+        file_alone_ok = False
+        if overrides:
+            try:
+                load_stack_config(path, ())
+                file_alone_ok = True
+            except ConfigError:
+                pass
+        if file_alone_ok:
+            keys = ", ".join(".".join(parse_override(t)[0]) for t in overrides)
+            raise ConfigError(f"{message} (from --set {keys})") from None
         raise ConfigError(f"{path}: {message}" if path is not None and str(path) not in message else message) from None
 
 

@@ -71,7 +71,7 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
     min_score are left as they are (the tracker ignores them: no lane search for them)."""
     out = []
     for det in detections:
-        if not det.is_finite() or det.score < min_score:  # the tracker drops it (and says why)
+        if not det.is_finite() or det.score < min_score:  # the tracker drops it
             out.append(det)
             continue
         xy = np.array([det.x, det.y])

@@ -103,9 +103,11 @@ class TrackerConfig:
     yaw_smoothing: float = 0.5
     # The defaults (velocity from positions, coasting up to 8 frames but no longer than a track
     # was seen) were measured in closed loop, `full` on the 80 seeded episodes of the suite:
-    # 8 collisions against 11 with the detector's velocities and max_age 3 (results/full_trk_v1
-    # vs results/full_snap2_infl1). The detector's velocities (mAVE ~3 m/s) left crossing cars at
-    # the roundabout with a near-zero velocity; with them and the longer coasting: 15 collisions.
+    # 8 collisions against 11 with the detector's velocities and max_age 3 (results/full_v5 vs
+    # results/full_snap2_infl1; within two standard errors). The detector's velocities (mAVE
+    # ~3 m/s) left crossing cars at the roundabout with a near-zero velocity; with them and the
+    # longer coasting: 15 collisions. coast_by_hits off (every track coasts 8 frames): 9, one
+    # episode from the defaults -- kept for the mechanism (stale short tracks braking the ego).
     measure_velocity: bool = False
     # A track coasts at most as many frames as it was matched (and at most max_age): a car seen
     # for 1 s survives a detection gap at a camera seam, a two-frame false positive does not

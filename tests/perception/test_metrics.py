@@ -125,7 +125,7 @@ def test_recall_by_range_counts_each_truth_once_per_range_bin():
         return [x, y, 0.75, 5, 2, 1.5, 0, 0, 0]
 
     gt = np.array([box(6, 0), box(7, 2.5), box(15, 4), box(40, 0)])
-    # One detection between the two near cars (1.0 and 1.5 m away): it finds the closer one only.
+    # One detection between the two near cars (1.0 and 1.8 m away): it finds the closer one only.
     # The 15 m car is found 0.5 m off; the far one is missed; a faint detection does not count.
     pred = np.array([box(6, 1.0), box(15.5, 4), box(40, 0)])
     res = recall_by_range([FrameDetections(pred, np.array([0.9, 0.9, 0.1]), gt)])
@@ -133,3 +133,7 @@ def test_recall_by_range_counts_each_truth_once_per_range_bin():
     assert res["10-20 m"] == {"n": 1, "recall": 1.0, "centre_error_median_m": pytest.approx(0.5)}
     assert res["20-30 m"] == {"n": 0, "recall": None, "centre_error_median_m": None}
     assert res["30-50 m"] == {"n": 1, "recall": 0.0, "centre_error_median_m": None}
+    assert (res["score_threshold"], res["match_radius_m"]) == (0.3, 2.0)
+    # A truth at exactly 50 m counts in the last bin; a detection exactly 2 m off does not match.
+    edge = recall_by_range([FrameDetections(np.array([box(50, 2.0)]), np.array([0.9]), np.array([box(50, 0)]))])
+    assert edge["30-50 m"] == {"n": 1, "recall": 0.0, "centre_error_median_m": None}

@@ -89,3 +89,9 @@ def test_stack_errors_name_where_the_bad_value_came_from(tmp_path):
     with pytest.raises(ConfigError, match=r"^.*stack.toml: perception.lane_snap_m") as err:
         load_stack_config(bad, ())
     assert "--set" not in str(err.value)
+    # A good override beside a bad file value is not blamed; a bad MPC override is.
+    with pytest.raises(ConfigError) as err:
+        load_stack_config(bad, ("tracker.min_hits=3",))
+    assert "--set" not in str(err.value) and "stack.toml" in str(err.value)
+    with pytest.raises(ConfigError, match=r"\(from --set mpc.limits.accel_max_mps2\)$"):
+        load_stack_config(None, ("mpc.limits.accel_max_mps2=-1",))

@@ -47,9 +47,10 @@ def test_coast_by_hits_lets_a_short_track_die_first():
     gap = long_seen + [[] for _ in range(3)]  # then nothing for 3 frames
     cfg = TrackerConfig(max_age=8, coast_by_hits=True)
     _, state, reports = _run(gap, cfg)
-    # The track matched 6 times coasts on; the one matched twice died after its second miss.
+    # The track matched 6 times coasts on; the one matched twice coasts 2 frames and dies at
+    # its third miss.
     assert [(t.hits, t.misses) for t in state.tracks] == [(6, 3)]
-    assert any(r.died for r in reports)
+    assert reports[-2].died == () and reports[-1].died == (2,)
     _, state, _ = _run(gap, TrackerConfig(max_age=8, coast_by_hits=False))  # without: both coast up to max_age
     assert sorted((t.hits, t.misses) for t in state.tracks) == [(2, 3), (6, 3)]
 
@@ -92,7 +93,8 @@ def test_velocity_from_positions_when_detection_velocity_is_not_measured():
     frames = [[_det(1.0 * k, 0.0, vx=0.0)] for k in range(15)]
     _, measured, _ = _run(frames, TrackerConfig(measure_velocity=True))
     _, from_positions, _ = _run(frames, TrackerConfig(measure_velocity=False))
-    # Measured, the pull can cost a match and leave a coasting second track: compare the longest.
-    a, b = (max(Tracker.reported(s), key=lambda t: t.hits) for s in (measured, from_positions))
+    # Measured, the pull can cost a match and leave a coasting second track: take its longest.
+    a = max(Tracker.reported(measured), key=lambda t: t.hits)
+    (b,) = Tracker.reported(from_positions)
     assert abs(b.velocity[0] - 10.0) < 1.0 and abs(b.velocity[1]) < 0.5
     assert abs(a.velocity[0] - 10.0) > abs(b.velocity[0] - 10.0) + 1.0
