@@ -178,10 +178,22 @@ def read_toml(path: str | Path) -> dict:
 def load(cls, path: str | Path | None = None, overrides: list[str] | None = None):
     """Load `cls` from a TOML file (or its defaults when path is None), then apply overrides."""
     data = read_toml(path) if path is not None else {}
-    data = apply_overrides(data, overrides or [])
     try:
-        return from_dict(cls, data)
+        return from_dict(cls, apply_overrides(data, overrides or []))
     except ConfigError as exc:
-        if path is not None and str(path) not in str(exc):
-            raise ConfigError(f"{path}: {exc}") from None
-        raise
+        raise located_error(exc, path, overrides or [], lambda: from_dict(cls, data)) from None
+
+
+def located_error(exc: ConfigError, path, overrides, load_file_alone) -> ConfigError:
+    """`exc` naming where the bad value came from: the --set overrides when the file alone
+    (`load_file_alone()`, without them) loads, else the file."""
+    message = str(exc)
+    if overrides:
+        try:
+            load_file_alone()
+        except ConfigError:
+            pass
+        else:
+            keys = ", ".join(".".join(parse_override(t)[0]) for t in overrides)
+            return ConfigError(f"{message} (from --set {keys})")
+    return ConfigError(f"{path}: {message}" if path is not None and str(path) not in message else message)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pipeline.config import ConfigError, apply_overrides, from_dict, parse_override, read_toml, to_dict
+from pipeline.config import ConfigError, apply_overrides, from_dict, located_error, read_toml, to_dict
 from pipeline.results import EpisodeLog, episode_key, episode_summary, episode_trace, summarize, write_json
 from pipeline.stacks import StackConfig, build_stack, validate_stack_name
 from sims.runner import run_episode
@@ -63,19 +63,7 @@ def load_stack_config(path: Path | None, overrides: tuple[str, ...]) -> StackCon
     try:
         return from_dict(StackConfig, data)
     except ConfigError as exc:
-        message = str(exc)
-        # Name where the bad value came from: if the file alone loads, the --set overrides did it.
-        file_alone_ok = False
-        if overrides:
-            try:
-                load_stack_config(path, ())
-                file_alone_ok = True
-            except ConfigError:
-                pass
-        if file_alone_ok:
-            keys = ", ".join(".".join(parse_override(t)[0]) for t in overrides)
-            raise ConfigError(f"{message} (from --set {keys})") from None
-        raise ConfigError(f"{path}: {message}" if path is not None and str(path) not in message else message) from None
+        raise located_error(exc, path, overrides, lambda: load_stack_config(path, ())) from None
 
 
 def _merge(base: dict, top: dict) -> dict:

@@ -68,7 +68,7 @@ def test_shipped_stack_config_loads(tmp_path):
         load(StackConfig, "configs/stack/default.toml", ["perception.forecast_source=oracle"])
     with pytest.raises((ConfigError, ValueError), match="obstacle_inflation"):
         load(StackConfig, "configs/stack/default.toml", ["perception.obstacle_inflation_lat_m=-1"])
-    with pytest.raises((ConfigError, ValueError), match="lane_snap_m"):
+    with pytest.raises(ConfigError, match=r"lane_snap_m .*\(from --set perception.lane_snap_m\)$"):
         load(StackConfig, "configs/stack/default.toml", ["perception.lane_snap_m=-1"])
     assert load(StackConfig, "configs/stack/default.toml", ["perception.lane_snap_m=2"]).perception.lane_snap_m == 2.0
     with pytest.raises(ConfigError, match="config file not found"):
