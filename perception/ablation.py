@@ -16,7 +16,6 @@ Spread: the population standard deviation over seeds (for two seeds, half their 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -24,7 +23,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 import torch
@@ -58,7 +57,7 @@ def resolve_config(spec: str | Path | tuple[str, PerceptionConfig]) -> tuple[str
     if isinstance(spec, tuple):
         return spec[0], spec[1]
     s = str(spec)
-    if s[:1] in "+-" and s[1:] in MODULES:
+    if is_module_toggle(s):
         return _toggle(s)
     path = Path(s)
     if path.suffix != ".toml":
@@ -66,6 +65,11 @@ def resolve_config(spec: str | Path | tuple[str, PerceptionConfig]) -> tuple[str
     if not path.is_file():
         raise FileNotFoundError(f"ablation config not found: {spec} (looked for {path})")
     return path.stem, load_config(path)
+
+
+def is_module_toggle(spec: str) -> bool:
+    """'-spatial', '+multi_level': one module of the default switched (not a file or config name)."""
+    return spec[:1] in "+-" and spec[1:] in MODULES
 
 
 def _toggle(spec: str) -> tuple[str, PerceptionConfig]:
@@ -129,11 +133,14 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
                  seeds: Iterable[int] = (0, 1), steps: int = 1000, *, threads: int = 2, bench_frames: int = 40,
                  bench_threads: int = 1, max_range_m: float = 50.0, max_eval_frames_per_episode: int | None = None,
                  progress: bool = True, command: str | None = None, focus_scenario: str = "highway",
-                 extra_data: Iterable[str | Path] = ()) -> dict[str, Any]:
+                 extra_data: Iterable[str | Path] = (),
+                 row_seeds: Mapping[str, Iterable[int]] | None = None) -> dict[str, Any]:
     """Train every config for every seed (same data, same steps), evaluate on the held-out episodes
     (objects within max_range_m), time the forward pass on `bench_threads` threads, and write
     OUT/ablation.json and OUT/ablation.md. Returns the JSON object. extra_data: more datasets
-    used for training only (data_dir's held-out episodes stay the evaluation set).
+    used for training only (data_dir's held-out episodes stay the evaluation set). row_seeds:
+    seeds for named rows instead of `seeds` (the per-module rows on fewer seeds: each costs a
+    full training per seed); every row's seeds are written beside its values.
     """
     extra_data = tuple(Path(d) for d in extra_data)
     data_dir, out = Path(data_dir), Path(out_dir)
@@ -143,10 +150,16 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
     names = [n for n, _ in rows]
     if len(set(names)) != len(names):
         raise ValueError(f"duplicate ablation rows: {names}")
+    row_seeds = {k: tuple(int(s) for s in v) for k, v in (row_seeds or {}).items()}
+    if set(row_seeds) - set(names):
+        raise ValueError(f"row_seeds names rows that are not in the ablation: {sorted(set(row_seeds) - set(names))}")
+    seeds_of = {name: row_seeds.get(name, seeds) for name in names}
+    if not all(seeds_of.values()):
+        raise ValueError(f"every ablation row needs at least one seed; got {seeds_of}")
     t0 = time.perf_counter()
     runs: dict[str, dict[int, dict[str, Any]]] = {}
     for name, cfg in rows:
-        for seed in seeds:
+        for seed in seeds_of[name]:
             run_dir = out / "runs" / f"{name}_s{seed}"
             summary = _train_or_reuse(data_dir, cfg, run_dir, seed, steps, threads, progress, extra_data)
             metrics_path = run_dir / "metrics.json"
@@ -165,32 +178,34 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
                 metrics_path.write_text(json.dumps(res, indent=2))
             runs.setdefault(name, {})[seed] = {"metrics": res, "train_wall_s": summary.get("wall_s"),
                                                "reused": bool(summary.get("reused"))}
-    # Latency of every row (seed-0 weights; latency does not depend on the weights).
-    models = {name: load_checkpoint(out / "runs" / f"{name}_s{seeds[0]}" / "model.pt")[0] for name in names}
+    # Latency of every row (its first seed's weights; latency does not depend on the weights).
+    models = {name: load_checkpoint(out / "runs" / f"{name}_s{seeds_of[name][0]}" / "model.pt")[0] for name in names}
     lat = _latencies(models, bench_frames, bench_threads)
     base_name = next((n for n, c in rows if c.flow == baseline_config(c).flow), None)
 
     table: dict[str, Any] = {}
     for name, cfg in rows:
-        entry: dict[str, Any] = {"flow": dataclasses.asdict(cfg.flow), "per_seed": {}}
+        row = seeds_of[name]
+        entry: dict[str, Any] = {"flow": dataclasses.asdict(cfg.flow), "seeds": list(row), "per_seed": {}}
         for sec, key in METRICS:
-            vals = [runs[name][s]["metrics"][sec][key] for s in seeds]
+            vals = [runs[name][s]["metrics"][sec][key] for s in row]
             mean, spread = _mean_spread(vals)
             entry[key] = {"mean": mean, "spread": spread, "values": vals}
         # The same metrics on the held-out episodes of one scenario (the issue's targets are on highway).
-        per_sc = [runs[name][s]["metrics"].get("per_scenario", {}).get(focus_scenario) for s in seeds]
+        per_sc = [runs[name][s]["metrics"].get("per_scenario", {}).get(focus_scenario) for s in row]
         if all(per_sc):
             entry[focus_scenario] = {key: dict(zip(("mean", "spread"), _mean_spread([p[sec][key] for p in per_sc])))
                                      for sec, key in METRICS}
         entry["latency_ms"] = lat[name]
         entry["latency_ratio"] = lat[name] / lat[base_name] if base_name else None
-        entry["train_wall_s"] = [runs[name][s]["train_wall_s"] for s in seeds]
-        entry["per_seed"] = {str(s): {key: runs[name][s]["metrics"][sec][key] for sec, key in METRICS} for s in seeds}
+        entry["train_wall_s"] = [runs[name][s]["train_wall_s"] for s in row]
+        entry["per_seed"] = {str(s): {key: runs[name][s]["metrics"][sec][key] for sec, key in METRICS} for s in row}
         table[name] = entry
     result = {
-        "data_dir": str(data_dir), "extra_data": [str(d) for d in extra_data], "steps": steps, "seeds": list(seeds), "threads": threads,
+        "data_dir": str(data_dir), "extra_data": [str(d) for d in extra_data], "steps": steps,
+        "seeds": sorted({s for v in seeds_of.values() for s in v}), "threads": threads,
         "bench_threads": bench_threads, "bench_frames": bench_frames, "max_range_m": max_range_m,
-        "held_out_episodes": runs[names[0]][seeds[0]]["metrics"]["eval"]["episodes"],
+        "held_out_episodes": runs[names[0]][seeds_of[names[0]][0]]["metrics"]["eval"]["episodes"],
         "baseline_row": base_name, "focus_scenario": focus_scenario, "rows": table, "wall_s": round(time.perf_counter() - t0, 1),
         "command": command or " ".join(sys.argv),
         "spread": "population standard deviation over seeds (two seeds: half their difference)",
@@ -211,6 +226,18 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+def _row_seeds(entry: dict[str, Any], default: list[int]) -> list[int]:
+    """A row's seeds (files written before rows had their own seeds: the ablation's)."""
+    return entry.get("seeds", default)
+
+
+def _cell(stat: dict[str, float], n_seeds: int) -> str:
+    """'mean ± spread'; a one-seed row has no spread to show, so only its value."""
+    if n_seeds == 1:
+        return f"{stat['mean']:.3f}"
+    return f"{stat['mean']:.3f} ± {stat['spread']:.3f}"
+
+
 def format_markdown(result: dict[str, Any]) -> str:
     """The ablation table as Markdown: mean ± spread over seeds per metric, latency and ratio."""
     seeds = result["seeds"]
@@ -221,19 +248,20 @@ def format_markdown(result: dict[str, Any]) -> str:
              f"within {result['max_range_m']:g} m. Values: mean ± {result['spread']}. Latency: median per-frame "
              f"forward (six cameras, T-frame history cached) on {result['bench_threads']} thread(s), all rows "
              f"interleaved in one run; ratio against `{result['baseline_row']}`.", "",
-             "| config | mAP ↑ | NDS ↑ | mATE [m] ↓ | mAVE [m/s] ↓ | minADE [m] ↓ | minFDE [m] ↓ | latency [ms] | ratio |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| config | seeds | mAP ↑ | NDS ↑ | mATE [m] ↓ | mAVE [m/s] ↓ | minADE [m] ↓ | minFDE [m] ↓ | latency [ms] | ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in result["rows"].items():
-        cells = [f"{e[k]['mean']:.3f} ± {e[k]['spread']:.3f}" for _, k in METRICS]
+        row = _row_seeds(e, seeds)
+        cells = [_cell(e[k], len(row)) for _, k in METRICS]
         ratio = f"{e['latency_ratio']:.2f}" if e["latency_ratio"] is not None else "-"
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['latency_ms']:.1f} | {ratio} |")
+        lines.append(f"| {name} | {', '.join(map(str, row))} | " + " | ".join(cells) + f" | {e['latency_ms']:.1f} | {ratio} |")
     focus = result.get("focus_scenario")
     if focus and all(focus in e for e in result["rows"].values()):
         lines += ["", f"Held-out `{focus}` episodes only:", "",
                   "| config | " + " | ".join(k for _, k in METRICS) + " |", "|---|" + "---|" * len(METRICS)]
         for name, e in result["rows"].items():
-            lines.append(f"| {name} | " + " | ".join(f"{e[focus][k]['mean']:.3f} ± {e[focus][k]['spread']:.3f}"
-                                                      for _, k in METRICS) + " |")
+            n = len(_row_seeds(e, seeds))
+            lines.append(f"| {name} | " + " | ".join(_cell(e[focus][k], n) for _, k in METRICS) + " |")
     lines += ["", "Per seed:", "", "| config | seed | " + " | ".join(k for _, k in METRICS) + " |",
               "|---|---|" + "---|" * len(METRICS)]
     for name, e in result["rows"].items():
@@ -244,22 +272,10 @@ def format_markdown(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="FlowAD ablation table (train, evaluate, benchmark)")
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--configs", default="flowad,baseline",
-                    help="comma-separated names/paths; 'modules' adds one row per FlowAD module")
-    ap.add_argument("--seeds", default="0,1")
-    ap.add_argument("--steps", type=int, default=1000)
-    ap.add_argument("--threads", type=int, default=2)
-    args = ap.parse_args(argv)
-    specs: list[Any] = []
-    for c in args.configs.split(","):
-        specs += module_ablation_configs() if c == "modules" else [c]
-    res = run_ablation(args.data, args.out, specs, [int(s) for s in args.seeds.split(",")], args.steps,
-                       threads=args.threads, command="python -m perception.ablation " + " ".join(argv or sys.argv[1:]))
-    print((Path(args.out) / "ablation.md").read_text())
-    return 0 if res["rows"] else 1
+    """`python -m perception.ablation ...` is `egoflow ablation ...`: one parser, one set of options."""
+    from pipeline.cli import main as cli_main
+
+    return cli_main(["ablation", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--out", required=True, type=Path)
     ab.add_argument("--configs", default="flowad,baseline", help="names in configs/perception, TOML paths, or 'modules' for one row per module")
     ab.add_argument("--seeds", default="0,1")
+    ab.add_argument("--module-seeds", default=None, metavar="SEEDS",
+                    help="seeds of the per-module rows ('modules', '-spatial', ...) when fewer than --seeds: "
+                         "each row costs one training per seed (default: --seeds)")
     ab.add_argument("--steps", type=int, default=1200)
     ab.add_argument("--threads", type=int, default=1)
 
@@ -260,22 +263,34 @@ def _open_loop(args) -> int:
     return 0
 
 
+def _seed_list(option: str, text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"{option}: expected comma-separated integers, got '{text}'") from None
+    if not seeds:
+        raise ValueError(f"{option}: no seed given")
+    return seeds
+
+
 def _ablation(args) -> int:
-    from perception.ablation import module_ablation_configs, run_ablation
+    from perception.ablation import is_module_toggle, module_ablation_configs, resolve_config, run_ablation
 
     _require_datasets(args.data, args.extra_data)
-    try:
-        seeds = tuple(int(x) for x in args.seeds.split(",") if x.strip())
-    except ValueError:
-        raise ValueError(f"--seeds: expected comma-separated integers, got '{args.seeds}'") from None
+    seeds = _seed_list("--seeds", args.seeds)
+    module_seeds = seeds if args.module_seeds is None else _seed_list("--module-seeds", args.module_seeds)
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1; got {args.steps}")
     configs: list = []
+    row_seeds: dict[str, tuple[int, ...]] = {}
     for c in (c.strip() for c in args.configs.split(",") if c.strip()):
         # 'modules' expands to one row per module, each switched in the default model.
-        configs.extend(module_ablation_configs()) if c == "modules" else configs.append(c)
+        rows = module_ablation_configs() if c == "modules" else [resolve_config(c)]
+        configs.extend(rows)
+        if c == "modules" or is_module_toggle(c):
+            row_seeds.update({name: module_seeds for name, _ in rows})
     run_ablation(args.data, args.out, configs=configs, seeds=seeds, steps=args.steps, threads=args.threads,
-                 command="egoflow " + " ".join(sys.argv[1:]), extra_data=args.extra_data)
+                 command="egoflow " + " ".join(sys.argv[1:]), extra_data=args.extra_data, row_seeds=row_seeds)
     print((args.out / "ablation.md").read_text())
     return 0
 

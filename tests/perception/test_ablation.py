@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from perception.ablation import module_ablation_configs, resolve_config, run_ablation
 from perception.config import baseline_config
 
@@ -31,3 +33,32 @@ def test_module_rows():
     assert "-spatial" in names and "+multi_level" in names and len(names) == 8
     assert resolve_config("-temporal")[1].flow.temporal is False
     assert resolve_config("baseline")[0] == "baseline"
+
+
+def test_rows_with_their_own_seeds(small_config, synthetic_dir, tmp_path):
+    """Per-module rows may run on fewer seeds than the main rows: each row trains, reports and
+    benchmarks only its own seeds, and a one-seed row shows no spread it does not have."""
+    rows = [("full", small_config), ("base", baseline_config(small_config))]
+    res = run_ablation(synthetic_dir, tmp_path, rows, seeds=(0, 1), steps=1, threads=1, bench_frames=3,
+                       progress=False, row_seeds={"base": (1,)})
+    assert res["rows"]["full"]["seeds"] == [0, 1] and res["rows"]["base"]["seeds"] == [1]
+    assert set(res["rows"]["base"]["per_seed"]) == {"1"} and len(res["rows"]["base"]["mAP"]["values"]) == 1
+    assert res["seeds"] == [0, 1]
+    assert not (tmp_path / "runs" / "base_s0").exists() and (tmp_path / "runs" / "base_s1" / "model.pt").is_file()
+    lines: dict[str, str] = {}  # the first table's row per config (later tables repeat the names)
+    for ln in (tmp_path / "ablation.md").read_text().splitlines():
+        if ln.startswith("| "):
+            lines.setdefault(ln.split(" | ")[0], ln)
+    assert "±" in lines["| full"] and "±" not in lines["| base"] and lines["| base"].startswith("| base | 1 | ")
+    with pytest.raises(ValueError, match="not in the ablation"):
+        run_ablation(synthetic_dir, tmp_path, rows, seeds=(0,), steps=1, threads=1, progress=False,
+                     row_seeds={"typo": (0,)})
+
+
+def test_cli_module_seeds_parsed(synthetic_dir, tmp_path, capsys):
+    from pipeline.cli import main
+
+    assert main(["ablation", "--data", str(synthetic_dir), "--out", str(tmp_path), "--configs=-spatial",
+                 "--module-seeds", "0,x"]) == 2
+    assert "--module-seeds: expected comma-separated integers" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
