@@ -51,8 +51,9 @@ def run_perception_bench(n: int = 50, *, warmup: int = 10, threads: int = 1, see
     try:
         cfg = config or PerceptionConfig()
         torch.manual_seed(seed)
-        full = FlowADPerception(FlowADModel(cfg), score_threshold=0.0)
-        base = FlowADPerception(FlowADModel(baseline_config(cfg)), score_threshold=0.0)
+        # Detections only, as the `full` stack runs it (no learned-planner scene features).
+        full = FlowADPerception(FlowADModel(cfg), score_threshold=0.0, scene_features=False)
+        base = FlowADPerception(FlowADModel(baseline_config(cfg)), score_threshold=0.0, scene_features=False)
         # Interleave rounds so drift in machine load hits both equally.
         tf, tb = [], []
         rounds = 5

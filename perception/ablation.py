@@ -112,7 +112,7 @@ def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0)
         times: dict[str, list[float]] = {k: [] for k in models}
         rounds = 5
         per = max(1, math.ceil(frames / rounds))
-        percs = {k: FlowADPerception(m, score_threshold=0.0) for k, m in models.items()}
+        percs = {k: FlowADPerception(m, score_threshold=0.0, scene_features=False) for k, m in models.items()}
         for r in range(rounds):
             for k, p in percs.items():
                 times[k] += _time_steps(p, per, 8 if r == 0 else 3, seed)

@@ -26,7 +26,7 @@ def collect_predictions(model: FlowADModel, episodes, *, score_threshold: float 
     """Predictions and ground truth for every frame of the episodes (in order, history cached).
     feedback=False feeds a straight-ahead history instead of the executed poses (a fixed
     partition start and sizes: the feedback ablation, as `perception.feedback = false` runs it)."""
-    perc = FlowADPerception(model, score_threshold=score_threshold)
+    perc = FlowADPerception(model, score_threshold=score_threshold, scene_features=False)
     ds = ClipDataset(episodes, 1)
     frames: list[FrameDetections] = []
     total = sum(min(e.frames, max_frames_per_episode or e.frames) for e in episodes)

@@ -74,7 +74,7 @@ class FlowADPerception:
     """
 
     def __init__(self, model: FlowADModel, config: PerceptionConfig | None = None, *,
-                 score_threshold: float = 0.3, max_detections: int | None = None) -> None:
+                 score_threshold: float = 0.3, max_detections: int | None = None, scene_features: bool = True) -> None:
         self.model = model.eval()
         self.config = config or model.config
         if self.config.model != model.config.model or self.config.flow != model.config.flow:
@@ -83,7 +83,9 @@ class FlowADPerception:
         self.max_detections = max_detections
         self.state = PerceptionState()
         # The last frame's scene features for a learned planner (planner.learned.SCENE_KEYS but
-        # ego_poses), batch 1; None before the first frame and after a rejected one.
+        # ego_poses), batch 1; None before the first frame, after a rejected one, and always with
+        # scene_features=False (detections only: the `full` stack, the benchmarks).
+        self.scene_features = bool(scene_features)
         self.last_scene_features: dict[str, torch.Tensor | None] | None = None
 
     def reset(self) -> None:
@@ -150,8 +152,8 @@ class FlowADPerception:
         self.state.last_timestamp = ts
         frames = [self.state.frames[0]] * (T - len(self.state.frames)) + self.state.frames
         frames = [_shift(f, origin, ts) for f in frames]
-        out = self.model.decode(frames)
-        self.last_scene_features = dict(out["planning"])
+        out = self.model.decode(frames, scene_features=self.scene_features)
+        self.last_scene_features = dict(out["planning"]) if out["planning"] is not None else None
         return out
 
     def _to_detections(self, out: dict, ts: float) -> Detections:

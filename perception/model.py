@@ -196,12 +196,14 @@ class FlowADModel(nn.Module):
                           intrinsics, extrinsics)
 
     # ------------------------------------------------------------------ flow + heads over T frames
-    def decode(self, frames: list[FrameState]) -> dict[str, Any]:
+    def decode(self, frames: list[FrameState], *, scene_features: bool = True) -> dict[str, Any]:
         """frames: the T cached frames, oldest first (repeat the oldest to pad a short history).
 
         Returns logits (L, B, M), boxes (L, B, M, 10) box codes, motion (B, M, K, S, 2) positions
-        relative to the box centre [m], mode_logits (B, M, K), and aux losses {spatial_kl, temporal_kl}
-        (training with prediction losses only).
+        relative to the box centre [m], mode_logits (B, M, K), aux losses {spatial_kl, temporal_kl}
+        (training with prediction losses only) and planning: the scene features a learned planner
+        reads (see `_planning_context`), None with scene_features=False (a detection-only caller
+        such as the `full` stack skips their dozen tensor ops per frame).
         """
         m, fl = self.config.model, self.config.flow
         cur = frames[-1]
@@ -251,7 +253,7 @@ class FlowADModel(nn.Module):
                     flow_kv = self._enhancement_kv(summary.reshape(B, Lf * self.U, C))
                 unit_hits = {lvl: cur.geoms[lvl].col_unit_hits for lvl in self.flow_levels}
 
-        planning = self._planning_context(cur, flats_cur, summary if self.flow_levels else None)
+        planning = self._planning_context(cur, flats_cur, summary if self.flow_levels else None) if scene_features else None
 
         # Head context: channels-last features of every frame, the current one fused.
         flats = [f.flats for f in frames[:-1]]
@@ -292,7 +294,8 @@ class FlowADModel(nn.Module):
             logits.append(logit)
             boxes.append(box)
         traj, mode_logits = self.motion(query, box)
-        planning.update(agent_queries=query, agent_boxes=self._normalise(box), agent_logits=logits[-1].detach())
+        if planning is not None:
+            planning.update(agent_queries=query, agent_boxes=self._normalise(box), agent_logits=logits[-1].detach())
         return {"logits": torch.stack(logits), "boxes": torch.stack(boxes), "motion": traj,
                 "mode_logits": mode_logits, "aux": aux, "planning": planning}
 

@@ -52,7 +52,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
 
     torch.set_num_threads(threads)
     model, _ = load_checkpoint(checkpoint)
-    perception = FlowADPerception(model, score_threshold=score_threshold)
+    perception = FlowADPerception(model, score_threshold=score_threshold, scene_features=False)
     _, episodes = read_manifest(data_dir)
     if split == "val":
         _, episodes = split_episodes(episodes, model.config.train.val_fraction, model.config.train.split_seed)

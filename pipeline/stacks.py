@@ -240,7 +240,9 @@ class UnknownStackError(ValueError):
     pass
 
 
-def _perception(config: StackConfig):
+def _perception(config: StackConfig, *, scene_features: bool):
+    """The shipped (or configured) FlowAD checkpoint behind FlowADPerception; scene_features: the
+    learned planner's inputs are computed too (only the learned stacks read them)."""
     import torch
 
     from perception.inference import FlowADPerception
@@ -251,7 +253,7 @@ def _perception(config: StackConfig):
         raise ValueError(f"perception.checkpoint: no such file {path} (train one with egoflow train, or use a shipped one)")
     torch.set_num_threads(config.perception.threads)
     model, _ = load_checkpoint(path)
-    return FlowADPerception(model, score_threshold=config.perception.score_threshold)
+    return FlowADPerception(model, score_threshold=config.perception.score_threshold, scene_features=scene_features)
 
 
 def build_full_stack(config: StackConfig, name: str = "full"):
@@ -259,7 +261,7 @@ def build_full_stack(config: StackConfig, name: str = "full"):
     from pipeline.full_stack import FeedbackConfig, FullStackAgent
     from planner.mpc import MpcPlanner
 
-    perception = _perception(config)
+    perception = _perception(config, scene_features=False)
     smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
     return FullStackAgent(name, perception, MpcPlanner(config.mpc, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
 
@@ -273,7 +275,7 @@ def build_learned_stack(config: StackConfig, name: str = "learned"):
     lc = config.learned
     runtime = {"rescoring": lc.rescoring, "collision_margin_m": lc.collision_margin_m, "collision_penalty": lc.collision_penalty}
     head, _ = load_planner(lc.checkpoint_path(), runtime, perception_checkpoint=config.perception.checkpoint_path())
-    perception = _perception(config)
+    perception = _perception(config, scene_features=True)
     smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
     planner = LearnedPlanner(head, name=name)
     if name == "hybrid":

@@ -57,6 +57,23 @@ def test_step_is_deterministic_after_reset(perception):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5)
 
 
+def test_scene_features_are_optional_and_change_no_detection():
+    """Detection-only callers (the `full` stack, the benchmarks) skip the learned planner's scene
+    features; the detections are the same either way."""
+    cfg = PerceptionConfig()
+    cfg = cfg.replace(model=dataclasses.replace(cfg.model, num_queries=12, anchor_grid=(4, 3)))
+    torch.manual_seed(0)
+    model = FlowADModel(cfg)
+    with_feats = FlowADPerception(model, score_threshold=0.0)
+    without = FlowADPerception(model, score_threshold=0.0, scene_features=False)
+    for i in range(3):
+        a, b = with_feats.step(*_inputs(i)), without.step(*_inputs(i))
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+        np.testing.assert_array_equal(a.trajectories, b.trajectories)
+        assert {"regions", "region_flow", "agent_queries"} <= set(with_feats.last_scene_features)
+        assert without.last_scene_features is None
+
+
 @pytest.mark.parametrize("mutate, match", [
     (lambda a: (a[0][:, :32], *a[1:]), "images must have shape"),
     (lambda a: (a[0].astype(np.float32), *a[1:]), "images must be uint8"),

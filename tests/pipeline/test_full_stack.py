@@ -149,3 +149,15 @@ def test_full_stack_with_lane_snap_plans_around_lane_centred_cars():
 
     assert (lane_offsets(()) < 0.05).all()  # the default: 2 m
     assert (lane_offsets(("perception.lane_snap_m=0",)) > 0.5).all()  # off: the planner sees the reported offset
+
+
+def test_full_stack_perception_skips_scene_features():
+    """`full` plans on tracks only: its perception does not compute the learned planner's inputs."""
+    from pipeline.stacks import build_stack, full_stack_available
+
+    config = load_stack_config(None, ())
+    if not full_stack_available(config):
+        import pytest
+
+        pytest.skip("no shipped perception checkpoint")
+    assert build_stack("full", config).perception.scene_features is False

@@ -144,7 +144,9 @@ def test_learned_stack_falls_back_on_dropped_camera_frames():
     record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=dropping_sensor, max_steps=10)
     statuses = [f.status for f in record.frames]
     assert statuses[6] == statuses[7] == "fallback_shifted", statuses
-    assert all(s in ("ok", "fallback_shifted") for s in statuses)
+    # Every other frame plans from the perception's scene features (the learned stacks ask for them).
+    assert agent.perception.scene_features
+    assert [s for i, s in enumerate(statuses) if i not in (6, 7)] == ["ok"] * (len(statuses) - 2), statuses
     events = [e for f in record.frames for e in f.events]
     assert sum(e.startswith("perception_skipped") for e in events) == 2
     assert all(np.isfinite([f.control.acceleration, f.control.steering]).all() for f in record.frames)
