@@ -135,8 +135,18 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
     csv_path = out / "losses.csv"
     fieldnames: list[str] | None = None
     if csv_path.is_file() and step > 0:
-        with open(csv_path) as f:
-            fieldnames = next(csv.reader(f), None)
+        with open(csv_path, newline="") as f:
+            reader = csv.reader(f)
+            fieldnames = next(reader, None)
+            logged = list(reader)
+        # A run killed after its last checkpoint logged steps it will now train again: drop those
+        # rows so the resumed log has every step once.
+        kept = [r for r in logged if r and int(float(r[0])) <= step]
+        if fieldnames is not None and len(kept) != len(logged):
+            with open(csv_path, "w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(fieldnames)
+                writer.writerows(kept)
 
     def save_state(epoch: int) -> None:
         tmp = state_path.with_suffix(".tmp")

@@ -104,9 +104,16 @@ def test_train_resume_and_evaluate(synthetic_dir, small_config, tmp_path):
     assert s1["steps"] == 2
     for name in ("losses.csv", "losses.png", "last.pt", "model.pt", "train_summary.json"):
         assert (out / name).is_file(), name
+    # As if the run had been killed after logging steps 3 and 4 but before checkpointing them:
+    # resuming trains them again and must not log them twice.
+    logged = (out / "losses.csv").read_text().strip().splitlines()
+    with open(out / "losses.csv", "a") as f:
+        for k in (3, 4):
+            f.write(",".join([str(k)] + logged[-1].split(",")[1:]) + "\n")
     s2 = train(synthetic_dir, small_config, out, epochs=2, seed=0, threads=1, max_steps=5, progress=False)
     assert s2["steps"] == 5  # resumed from step 2
     rows = (out / "losses.csv").read_text().strip().splitlines()
+    assert rows[0] == logged[0]
     assert [int(r.split(",")[0]) for r in rows[1:]] == [1, 2, 3, 4, 5]
     other = small_config.replace(flow=dataclasses.replace(small_config.flow, temporal=False))
     with pytest.raises(CheckpointError, match="different config"):
