@@ -121,6 +121,16 @@ def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0)
         torch.set_num_threads(prev)
 
 
+def _seed_tuple(name: str, seeds: Iterable[int]) -> tuple[int, ...]:
+    """Seeds as distinct ints; a str or a bare int is a caller's mistake, not a sequence of seeds."""
+    if isinstance(seeds, (str, bytes, int)):
+        raise TypeError(f"{name}: expected a sequence of int seeds, got {seeds!r}")
+    out = tuple(int(s) for s in seeds)
+    if len(set(out)) != len(out):
+        raise ValueError(f"{name}: seed given twice in {out} (one run would count as two)")
+    return out
+
+
 def _mean_spread(values: list[float]) -> tuple[float, float]:
     arr = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
     if not len(arr):
@@ -145,12 +155,12 @@ def run_ablation(data_dir: str | Path, out_dir: str | Path,
     extra_data = tuple(Path(d) for d in extra_data)
     data_dir, out = Path(data_dir), Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    seeds = tuple(int(s) for s in seeds)
+    seeds = _seed_tuple("seeds", seeds)
     rows = [resolve_config(c) for c in configs]
     names = [n for n, _ in rows]
     if len(set(names)) != len(names):
         raise ValueError(f"duplicate ablation rows: {names}")
-    row_seeds = {k: tuple(int(s) for s in v) for k, v in (row_seeds or {}).items()}
+    row_seeds = {k: _seed_tuple(f"row_seeds[{k!r}]", v) for k, v in (row_seeds or {}).items()}
     if set(row_seeds) - set(names):
         raise ValueError(f"row_seeds names rows that are not in the ablation: {sorted(set(row_seeds) - set(names))}")
     seeds_of = {name: row_seeds.get(name, seeds) for name in names}
@@ -272,7 +282,8 @@ def format_markdown(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m perception.ablation ...` is `egoflow ablation ...`: one parser, one set of options."""
+    """`python -m perception.ablation ...` is `egoflow ablation ...`: one parser, one set of options
+    (and its defaults: --steps 1200, --threads 1; before they were the module's own, 1000 and 2)."""
     from pipeline.cli import main as cli_main
 
     return cli_main(["ablation", *(sys.argv[1:] if argv is None else argv)])

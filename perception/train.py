@@ -43,6 +43,15 @@ def _lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
+def _step_of(row: list[str]) -> int | None:
+    """The step of a losses.csv row, None when unreadable (a line cut off by a kill)."""
+    try:
+        value = float(row[0])
+    except (ValueError, IndexError):
+        return None
+    return int(value) if math.isfinite(value) else None
+
+
 def plot_losses(csv_path: Path, png_path: Path) -> None:
     """Plot every loss column of losses.csv against the step (log scale)."""
     import matplotlib
@@ -141,17 +150,21 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
             logged = list(reader)
         # A run killed after its last checkpoint logged steps it will now train again: drop those
         # rows so the resumed log has every step once.
-        kept = [r for r in logged if r and int(float(r[0])) <= step]
+        # A row cut off by the kill (wrong length or no readable step) goes too.
+        kept = [r for r in logged if fieldnames is not None and len(r) == len(fieldnames) and _step_of(r) is not None
+                and _step_of(r) <= step]
         if fieldnames is not None and len(kept) != len(logged):
-            with open(csv_path, "w", newline="") as f:
+            tmp = csv_path.with_suffix(".tmp")
+            with open(tmp, "w", newline="") as f:
                 writer = csv.writer(f)
                 writer.writerow(fieldnames)
                 writer.writerows(kept)
+            tmp.replace(csv_path)
 
     def save_state(epoch: int) -> None:
         tmp = state_path.with_suffix(".tmp")
         torch.save({"config": config.to_dict(), "data": data_identity, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "step": step, "epoch": epoch, "loader_rng": gen.get_state(),
+                    "scheduler": sched.state_dict(), "step": step, "epoch": epoch, "loader_rng": epoch_loader_rng,
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(state_path)
 
@@ -161,9 +174,13 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
     model.train()
     epoch = start_epoch
     done = step >= total
+    epoch_loader_rng = gen.get_state()
     while not done and epoch < epochs:
-        # Skip batches already seen in this epoch when resuming mid-epoch.
+        # Skip batches already seen in this epoch when resuming mid-epoch. The loader draws the
+        # epoch's order from `gen` when it starts iterating, so a checkpoint keeps the state from
+        # before that draw: a resumed run replays the same order and trains the same batches.
         skip = step - epoch * steps_per_epoch
+        epoch_loader_rng = gen.get_state()
         for bi, batch in enumerate(loader):
             if bi < skip:
                 continue

@@ -198,7 +198,7 @@ def _train(args) -> int:
     config = apply_overrides(load_config(args.config), list(args.set))
     kwargs = {} if args.epochs is None else {"epochs": args.epochs}
     summary = train(args.data, config, args.out, seed=args.seed, threads=args.threads, max_steps=args.max_steps,
-                    progress=not args.no_progress, command="egoflow " + " ".join(sys.argv[1:]),
+                    progress=not args.no_progress, command="egoflow " + " ".join(args.argv),
                     extra_data=args.extra_data, **kwargs)
     print(f"trained {summary.get('steps')} steps in {summary.get('wall_s', 0):.0f} s -> {args.out / 'model.pt'}")
     return 0
@@ -226,7 +226,7 @@ def _train_planner(args) -> int:
             raise ValueError(f"--steps must be >= 1; got {args.steps}")
         config = dataclasses.replace(config, train=dataclasses.replace(config.train, steps=args.steps))
     manifest = train_planner(args.perception, args.data, args.out, config, seed=args.seed, threads=args.threads,
-                             progress=not args.no_progress, command="egoflow " + " ".join(sys.argv[1:]), cache_dir=args.cache)
+                             progress=not args.no_progress, command="egoflow " + " ".join(args.argv), cache_dir=args.cache)
     print(json.dumps(manifest["metrics"]["planning"], indent=2))
     print(f"planner: {args.out / 'planner.pt'}")
     return 0
@@ -270,6 +270,8 @@ def _seed_list(option: str, text: str) -> tuple[int, ...]:
         raise ValueError(f"{option}: expected comma-separated integers, got '{text}'") from None
     if not seeds:
         raise ValueError(f"{option}: no seed given")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"{option}: seed given twice in '{text}' (one run would count as two)")
     return seeds
 
 
@@ -289,8 +291,10 @@ def _ablation(args) -> int:
         configs.extend(rows)
         if c == "modules" or is_module_toggle(c):
             row_seeds.update({name: module_seeds for name, _ in rows})
+    if args.module_seeds is not None and not row_seeds:
+        raise ValueError("--module-seeds given, but --configs has no module rows ('modules', '-spatial', ...)")
     run_ablation(args.data, args.out, configs=configs, seeds=seeds, steps=args.steps, threads=args.threads,
-                 command="egoflow " + " ".join(sys.argv[1:]), extra_data=args.extra_data, row_seeds=row_seeds)
+                 command="egoflow " + " ".join(args.argv), extra_data=args.extra_data, row_seeds=row_seeds)
     print((args.out / "ablation.md").read_text())
     return 0
 
@@ -341,7 +345,9 @@ def _scenarios(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.argv = argv  # the command line as given, for the records that name their command
     handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "ablation": _ablation, "train": _train, "open-loop": _open_loop, "train-planner": _train_planner, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)

@@ -50,6 +50,10 @@ def test_rows_with_their_own_seeds(small_config, synthetic_dir, tmp_path):
         if ln.startswith("| "):
             lines.setdefault(ln.split(" | ")[0], ln)
     assert "±" in lines["| full"] and "±" not in lines["| base"] and lines["| base"].startswith("| base | 1 | ")
+    with pytest.raises(ValueError, match="seed given twice"):
+        run_ablation(synthetic_dir, tmp_path, rows, seeds=(0, 0), steps=1, threads=1, progress=False)
+    with pytest.raises(TypeError, match="sequence of int seeds"):
+        run_ablation(synthetic_dir, tmp_path, rows, seeds=(0,), steps=1, threads=1, progress=False, row_seeds={"base": "10"})
     with pytest.raises(ValueError, match="not in the ablation"):
         run_ablation(synthetic_dir, tmp_path, rows, seeds=(0,), steps=1, threads=1, progress=False,
                      row_seeds={"typo": (0,)})
@@ -58,7 +62,29 @@ def test_rows_with_their_own_seeds(small_config, synthetic_dir, tmp_path):
 def test_cli_module_seeds_parsed(synthetic_dir, tmp_path, capsys):
     from pipeline.cli import main
 
-    assert main(["ablation", "--data", str(synthetic_dir), "--out", str(tmp_path), "--configs=-spatial",
-                 "--module-seeds", "0,x"]) == 2
-    assert "--module-seeds: expected comma-separated integers" in capsys.readouterr().err
+    base = ["ablation", "--data", str(synthetic_dir), "--out", str(tmp_path)]
+    for extra, message in ((["--configs=-spatial", "--module-seeds", "0,x"], "--module-seeds: expected comma-separated integers"),
+                           (["--seeds", "0,0"], "--seeds: seed given twice"),
+                           (["--configs", "flowad,baseline", "--module-seeds", "0"], "--configs has no module rows")):
+        assert main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "runs").exists()
+
+
+def test_cli_gives_module_rows_their_seeds_and_records_the_command(synthetic_dir, tmp_path, monkeypatch):
+    """'modules' and '-module' rows get --module-seeds, the others --seeds; the recorded command is
+    the one typed, also through `python -m perception.ablation`."""
+    import perception.ablation as ablation
+
+    seen = {}
+    monkeypatch.setattr(ablation, "run_ablation", lambda data, out, **kw: seen.update(kw) or (tmp_path / "ablation.md").write_text("x"))
+    for configs, module_rows in (("flowad,-spatial,+multi_level", 2), ("baseline,modules", 8)):
+        args = ["--data", str(synthetic_dir), "--out", str(tmp_path), f"--configs={configs}", "--seeds", "0,1",
+                "--module-seeds", "0"]
+        assert ablation.main(args) == 0
+        names = [n if isinstance(n, str) else n[0] for n in seen["configs"]]
+        assert len(names) == 1 + module_rows
+        assert seen["seeds"] == (0, 1)
+        assert set(seen["row_seeds"]) == set(names[1:]) and set(seen["row_seeds"].values()) == {(0,)}
+        assert seen["command"] == "egoflow ablation " + " ".join(args)

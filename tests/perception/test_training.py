@@ -183,3 +183,31 @@ def test_per_scenario_metrics_split_frames_by_episode():
     assert res["a"]["detection"]["mAP"] > 0.99 and res["b"]["detection"]["mAP"] < 0.3
     with pytest.raises(ValueError, match="frames"):
         per_scenario_metrics([frame(0.0)], eps, 50.0)
+
+
+def test_interrupted_training_resumes_to_the_same_weights(synthetic_dir, small_config, tmp_path, monkeypatch):
+    """A run killed mid-epoch between checkpoints and resumed ends with the weights of a run never
+    interrupted: the same batches in the same order, every step logged once."""
+    kw = dict(epochs=3, seed=0, threads=1, max_steps=7, progress=False)
+    whole = train(synthetic_dir, small_config, tmp_path / "whole", **kw)
+    real_step = torch.optim.AdamW.step
+    calls = {"n": 0}
+
+    def dying_step(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 6:  # after the checkpoint at step 4 and the logged step 5
+            raise KeyboardInterrupt
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", dying_step)
+    with pytest.raises(KeyboardInterrupt):
+        train(synthetic_dir, small_config, tmp_path / "cut", **kw)
+    monkeypatch.setattr(torch.optim.AdamW, "step", real_step)
+    resumed = train(synthetic_dir, small_config, tmp_path / "cut", **kw)
+    assert resumed["steps"] == whole["steps"] == 7
+    a = torch.load(tmp_path / "whole" / "model.pt", weights_only=False)["state_dict"]
+    b = torch.load(tmp_path / "cut" / "model.pt", weights_only=False)["state_dict"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    steps = [int(r.split(",")[0]) for r in (tmp_path / "cut" / "losses.csv").read_text().strip().splitlines()[1:]]
+    assert steps == list(range(1, 8))
