@@ -149,10 +149,10 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
             fieldnames = next(reader, None)
             logged = list(reader)
         # A run killed after its last checkpoint logged steps it will now train again: drop those
-        # rows so the resumed log has every step once.
-        # A row cut off by the kill (wrong length or no readable step) goes too.
-        kept = [r for r in logged if fieldnames is not None and len(r) == len(fieldnames) and _step_of(r) is not None
-                and _step_of(r) <= step]
+        # rows so the resumed log has every step once. A row cut off by the kill (wrong length or
+        # no readable step) goes too.
+        width = len(fieldnames or ())
+        kept = [r for r in logged if len(r) == width and (k := _step_of(r)) is not None and k <= step]
         if fieldnames is not None and len(kept) != len(logged):
             tmp = csv_path.with_suffix(".tmp")
             with open(tmp, "w", newline="") as f:

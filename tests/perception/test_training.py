@@ -110,11 +110,13 @@ def test_train_resume_and_evaluate(synthetic_dir, small_config, tmp_path):
     with open(out / "losses.csv", "a") as f:
         for k in (3, 4):
             f.write(",".join([str(k)] + logged[-1].split(",")[1:]) + "\n")
+        f.write("2,0.5")  # and a line cut off mid-write (its step is not beyond the checkpoint)
     s2 = train(synthetic_dir, small_config, out, epochs=2, seed=0, threads=1, max_steps=5, progress=False)
     assert s2["steps"] == 5  # resumed from step 2
     rows = (out / "losses.csv").read_text().strip().splitlines()
     assert rows[0] == logged[0]
     assert [int(r.split(",")[0]) for r in rows[1:]] == [1, 2, 3, 4, 5]
+    assert {len(r.split(",")) for r in rows} == {len(rows[0].split(","))}
     other = small_config.replace(flow=dataclasses.replace(small_config.flow, temporal=False))
     with pytest.raises(CheckpointError, match="different config"):
         train(synthetic_dir, other, out, epochs=2, seed=0, threads=1, max_steps=6, progress=False)
