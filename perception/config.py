@@ -147,11 +147,25 @@ class LossConfig:
     match_cls_weight: float = 2.0
     match_box_weight: float = 0.25
     box_code_weights: tuple[float, ...] = (1.0, 1.0, 0.5, 1.0, 1.0, 0.5, 1.0, 1.0, 0.5, 0.5)
+    # Training only: a dense per-camera head on the current frame's FPN levels predicts where car
+    # centres project (CenterNet heatmap, penalty-reduced focal loss) and their log depth there
+    # (the dense depth supervision of Sparse4D v2 / SparseDrive). The sparse head alone reaches the
+    # backbone only through 49 queries' sampled points; the dense loss trains every pixel. 0: off
+    # (no head). The shipped TOMLs set 1; the default stays 0, what every config written before
+    # the head existed was trained with, so such runs load as they were and are never mistaken
+    # for runs of today's recipe. Inference never runs the head. Measured (data/percep, 3,600
+    # steps, held-out mAP, seeds 0 / 1): FlowAD 0.287 / 0.311 with it, 0.249 / 0.230 without.
+    dense_weight: float = 0.0
+    dense_depth_weight: float = 0.5  # of the log-depth L1 at the centre cells, relative to the heatmap
+    dense_levels: tuple[int, ...] = (0, 1, 2)  # FPN levels supervised (strides 4, 8, 16)
 
     def validate(self) -> None:
         _check(len(self.box_code_weights) == 10, "loss.box_code_weights", "needs 10 entries")
+        _check(len(self.dense_levels) >= 1 and all(0 <= lv < 4 for lv in self.dense_levels)
+               and len(set(self.dense_levels)) == len(self.dense_levels), "loss.dense_levels",
+               "needs distinct levels in 0..3")
         for f in ("cls_weight", "box_weight", "motion_reg_weight", "motion_cls_weight", "focal_alpha",
-                  "focal_gamma", "match_cls_weight", "match_box_weight"):
+                  "focal_gamma", "match_cls_weight", "match_box_weight", "dense_weight", "dense_depth_weight"):
             _check(getattr(self, f) >= 0, f"loss.{f}", "must be >= 0")
 
 

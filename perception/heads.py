@@ -278,3 +278,76 @@ def hungarian_match(logits: torch.Tensor, boxes: torch.Tensor, gt_codes: torch.T
         cost = cls_weight * (pos - neg) + box_weight * torch.cdist(boxes * code_weights, gt_codes * code_weights, p=1)
     r, c = linear_sum_assignment(cost.numpy())
     return r.astype(np.int64), c.astype(np.int64)
+
+
+class DenseAuxHead(nn.Module):
+    """Training-only dense head on an FPN level: per pixel a car-centre heatmap logit and a log
+    depth [log m]. Shared across levels and cameras. (B N, C, h, w) -> (B N, 2, h, w)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        # Depthwise-separable 3x3: a dense one at stride 4 cost a fifth of a training step.
+        self.net = nn.Sequential(nn.Conv2d(dim, dim, 3, 1, 1, groups=dim), nn.Conv2d(dim, dim // 2, 1), nn.ReLU(inplace=True),
+                                 nn.Conv2d(dim // 2, 2, 1))
+        nn.init.constant_(self.net[3].bias, 0.0)
+        with torch.no_grad():
+            self.net[3].bias[0] = -math.log((1 - 0.1) / 0.1)  # CenterNet's heatmap prior
+            self.net[3].bias[1] = math.log(20.0)  # depths are tens of metres
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.net(feat)
+
+
+def dense_targets(boxes: torch.Tensor, mask: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, *,
+                  feat_hw: tuple[int, int], image_size: tuple[int, int]
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """CenterNet targets of one FPN level from ground-truth boxes.
+
+    boxes (B, G, >=6) [x, y, z, l, w, h, ...] in the ego frame [m]; mask (B, G); intrinsics
+    (B, N, 3, 3); extrinsics (B, N, 4, 4) ego -> camera. Each box centre in front of a camera and
+    inside its image is a peak (exactly 1) at its cell, with a Gaussian of sigma = projected
+    size / 6 cells (>= 0.5) around it; heat is the maximum over boxes.
+    Returns heat (B, N, h, w), peak (B, N, h, w) bool, depth (B, N, h, w) [m] at the peaks (the
+    nearest box's where two share a cell), 0 elsewhere.
+    """
+    B, N = intrinsics.shape[:2]
+    h, w = feat_hw
+    H, W = image_size
+    sy, sx = H / h, W / w
+    centre = torch.cat([boxes[..., :3], torch.ones_like(boxes[..., :1])], dim=-1).to(extrinsics.dtype)  # (B, G, 4)
+    cam = torch.einsum("bnij,bgj->bngi", extrinsics[..., :3, :], centre)  # (B, N, G, 3)
+    depth = cam[..., 2]
+    uvw = torch.einsum("bnij,bngj->bngi", intrinsics, cam)
+    u = uvw[..., 0] / depth.clamp_min(1e-3)
+    v = uvw[..., 1] / depth.clamp_min(1e-3)
+    ok = mask[:, None, :] & (depth > 0.5) & (u >= 0) & (u < W) & (v >= 0) & (v < H)  # (B, N, G)
+    size_px = intrinsics[..., 0, 0][..., None] * 0.5 * (boxes[:, None, :, 3] + boxes[:, None, :, 4]) / depth.clamp_min(0.5)
+    sigma = (size_px / sx / 6.0).clamp_min(0.5)  # (B, N, G) [cells]
+    cu = (u / sx).floor().clamp(0, w - 1)
+    cv = (v / sy).floor().clamp(0, h - 1)
+    xs = torch.arange(w, dtype=u.dtype).view(1, 1, 1, 1, w)
+    ys = torch.arange(h, dtype=u.dtype).view(1, 1, 1, h, 1)
+    d2 = (xs - cu[..., None, None]) ** 2 + (ys - cv[..., None, None]) ** 2  # (B, N, G, h, w)
+    g = torch.exp(-d2 / (2 * sigma[..., None, None] ** 2)) * ok[..., None, None].to(u.dtype)
+    heat = g.amax(dim=2) if g.shape[2] else torch.zeros(B, N, h, w, dtype=u.dtype)
+    at_peak = (d2 == 0) & ok[..., None, None]  # (B, N, G, h, w)
+    peak = at_peak.any(dim=2)
+    far = torch.where(at_peak, depth[..., None, None], torch.full_like(d2, float("inf")))
+    peak_depth = far.amin(dim=2) if far.shape[2] else torch.zeros(B, N, h, w, dtype=u.dtype)
+    peak_depth = torch.where(peak, peak_depth, torch.zeros_like(peak_depth))
+    heat = torch.where(peak, torch.ones_like(heat), heat)
+    return heat, peak, peak_depth
+
+
+def dense_loss(pred: torch.Tensor, heat: torch.Tensor, peak: torch.Tensor, depth: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """CenterNet's penalty-reduced focal loss on the heatmap and an L1 on log depth at the peaks,
+    each normalised by the number of peaks. pred (B, N, 2, h, w); heat, peak, depth (B, N, h, w)."""
+    logit, log_depth = pred[:, :, 0], pred[:, :, 1]
+    n = peak.sum().clamp_min(1).to(logit.dtype)
+    p = torch.sigmoid(logit).clamp(1e-4, 1 - 1e-4)
+    pos = -(torch.log(p) * (1 - p) ** 2)
+    neg = -(torch.log(1 - p) * p**2 * (1 - heat) ** 4)
+    heat_l = torch.where(peak, pos, neg).sum() / n
+    depth_l = ((log_depth - depth.clamp_min(1e-3).log()).abs() * peak.to(logit.dtype)).sum() / n
+    return heat_l, depth_l

@@ -25,8 +25,8 @@ from perception.backbone import Backbone
 from perception.config import ConfigError, PerceptionConfig, config_from_dict
 from perception.flow import SpatialFlow, TemporalFlow, TokenFusion
 from perception.geometry import partition_start_column, scaled_unit_sizes, unit_size_scales
-from perception.heads import (NUM_LEVELS, DecoderLayer, MotionHead, encode_boxes, focal_loss, hungarian_match,
-                              relative_transforms)
+from perception.heads import (NUM_LEVELS, DecoderLayer, DenseAuxHead, MotionHead, dense_loss, dense_targets,
+                              encode_boxes, focal_loss, hungarian_match, relative_transforms)
 from perception.partition import (LocalAggregation, PartitionGeometry, cached_on_parameters, extract_units, partition_geometry,
                                   scatter_tokens, scatter_units, to_ring, unit_row_tokens)
 
@@ -100,6 +100,9 @@ class FlowADModel(nn.Module):
                          num_learned_points=m.num_learned_points, enhancement=self.enhancement)
             for _ in range(m.num_decoder_layers)])
         self.motion = MotionHead(dim=C, modes=m.motion_modes, steps=m.motion_steps)
+        # Training-only dense supervision (loss.dense_weight); absent when off, so older
+        # checkpoints keep their parameter set.
+        self.dense_head = DenseAuxHead(C) if config.loss.dense_weight > 0 else None
         self._geom_cache: dict[tuple[int, int, int, int], PartitionGeometry] = {}
 
     def _initial_boxes(self) -> torch.Tensor:
@@ -357,7 +360,12 @@ class FlowADModel(nn.Module):
                 frames.append(self.encode_frame(batch["images"][:, t], batch["intrinsics"][:, t],
                                                 batch["extrinsics"][:, t], batch["ego_poses"][:, t:t + 3],
                                                 batch["timestamp"][:, t]))
-        return self.decode(frames)
+        out = self.decode(frames)
+        if self.dense_head is not None and self.training:
+            feats = frames[-1].feats
+            out["dense"] = {lvl: self.dense_head(feats[lvl].flatten(0, 1)).unflatten(0, feats[lvl].shape[:2])
+                            for lvl in self.config.loss.dense_levels}  # level -> (B, N, 2, h, w)
+        return out
 
     # ------------------------------------------------------------------ losses
     def loss(self, out: dict[str, Any], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -419,6 +427,18 @@ class FlowADModel(nn.Module):
         losses["motion_cls"] = lc.motion_cls_weight * cls / n_mot
         for k, v in out["aux"].items():
             losses[k] = fl.kl_weight * v
+        if out.get("dense"):
+            heat_l, depth_l = [], []
+            image_size = (self.config.model.image_height, self.config.model.image_width)
+            for pred in out["dense"].values():
+                tgt = dense_targets(batch["boxes"].float(), batch["box_mask"], batch["intrinsics"][:, -1].float(),
+                                    batch["extrinsics"][:, -1].float(), feat_hw=tuple(pred.shape[-2:]),
+                                    image_size=image_size)
+                h_l, d_l = dense_loss(pred, *tgt)
+                heat_l.append(h_l)
+                depth_l.append(d_l)
+            losses["dense_heat"] = lc.dense_weight * torch.stack(heat_l).mean()
+            losses["dense_depth"] = lc.dense_weight * lc.dense_depth_weight * torch.stack(depth_l).mean()
         losses["total"] = sum(losses.values())
         return losses
 

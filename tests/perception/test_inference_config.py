@@ -106,8 +106,12 @@ def test_wrapper_rejects_mismatched_config():
 
 
 def test_shipped_tomls_match_defaults():
-    assert load_config(CONFIGS / "flowad.toml") == PerceptionConfig()
-    assert load_config(CONFIGS / "baseline.toml") == baseline_config()
+    # Except the dense head's weight: its dataclass default stays 0 (off), the value a config
+    # written before it existed was trained with, so old runs are neither rebuilt with a head
+    # they lack nor reused as runs of today's recipe (perception.ablation compares configs).
+    dense = lambda cfg: cfg.replace(loss=dataclasses.replace(cfg.loss, dense_weight=1.0))
+    assert load_config(CONFIGS / "flowad.toml") == dense(PerceptionConfig())
+    assert load_config(CONFIGS / "baseline.toml") == dense(baseline_config())
     assert load_config(CONFIGS / "flowad_lite.toml").flow.multi_level is False
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from perception.config import load_config
+from perception.config import load_config, normalised_config_dict
 from perception.model import load_checkpoint
 from perception.ship import SMALL_SET, make_small_heldout, small_set_metrics
 
@@ -39,7 +39,8 @@ def test_manifest_and_checkpoint_load(name):
     assert man["seeds"]["train"] is not None
     cfg = load_config(ROOT / man["config_file"])
     model, _ = load_checkpoint(path, cfg)  # raises if the embedded config differs from the TOML
-    assert json.loads(json.dumps(model.config.to_dict())) == man["config"]
+    # Keys added to the config since the manifest was written take their defaults.
+    assert json.loads(json.dumps(model.config.to_dict())) == json.loads(json.dumps(normalised_config_dict(man["config"])))
     assert man["small_set"] == SMALL_SET
 
 
