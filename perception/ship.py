@@ -102,3 +102,53 @@ def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_comma
     }
     (dest / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest
+
+
+class ShipError(ValueError):
+    """An ablation folder lacks the run, metrics or latency a shipped checkpoint needs."""
+
+
+def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *, seed: int = 0,
+                       config_file: str | None = None, small_dir: str | Path | None = None) -> dict[str, Any]:
+    """Ship the `name` row's seed-`seed` run of an `egoflow ablation` folder into dest: its weights,
+    the ablation's held-out metrics and interleaved latency for that run, and the commands that
+    made it (the ablation's own command; training = `egoflow train` with the row's config).
+    small_dir: the small held-out set (recorded with `make_small_heldout` when not given)."""
+    ablation_dir = Path(ablation_dir)
+    path = ablation_dir / "ablation.json"
+    if not path.is_file():
+        raise ShipError(f"{path} not found (run egoflow ablation first)")
+    abl = json.loads(path.read_text())
+    rows = abl.get("rows", {})
+    if name not in rows:
+        raise ShipError(f"{path}: no row {name!r} (rows: {', '.join(rows)})")
+    if seed not in rows[name].get("seeds", []):
+        raise ShipError(f"{path}: row {name!r} has no seed {seed} (seeds: {rows[name].get('seeds')})")
+    run_dir = ablation_dir / "runs" / f"{name}_s{seed}"
+    metrics_path = run_dir / "metrics.json"
+    if not (run_dir / "model.pt").is_file() or not metrics_path.is_file():
+        raise ShipError(f"{run_dir}: model.pt or metrics.json missing")
+    base = abl.get("baseline_row")
+    row = rows[name]
+    latency = {"ms_median": round(row["latency_ms"], 2), "ratio": round(row["latency_ratio"], 3),
+               "baseline_row": base, "baseline_median_ms": round(rows[base]["latency_ms"], 2) if base else None,
+               "threads": abl["bench_threads"], "frames": abl["bench_frames"], "command": abl["command"],
+               "note": "egoflow ablation latency: the row's first seed's weights, random images, six cameras, "
+                       "T-frame history cached, rows interleaved in one run (egoflow bench has the authoritative numbers)"}
+    config_file = config_file or f"configs/perception/{name}.toml"
+    if small_dir is None:
+        small_dir = make_small_heldout(ablation_dir / "small_heldout") \
+            if not (ablation_dir / "small_heldout" / "manifest.json").is_file() else ablation_dir / "small_heldout"
+    notes = (f"held-out = the episodes of {abl['data_dir']} not trained on (train.split_seed; "
+             f"metrics.held_out.per_scenario.highway is the issue's 'held-out highway episodes'); objects within "
+             f"{abl['max_range_m']:g} m. Row {name!r}, seed {seed}, of the ablation in {ablation_dir} "
+             f"({abl['steps']} steps, {abl['threads']} torch thread(s) per training).")
+    manifest = ship(run_dir, dest, config_file=config_file,
+                    train_command=f"egoflow train --data {abl['data_dir']} --config {config_file} --out runs/{name}_s{seed} "
+                                  f"--max-steps {abl['steps']} --seed {seed} --threads {abl['threads']}",
+                    eval_command=f"egoflow open-loop --checkpoint {Path(dest) / 'model.pt'} --data {abl['data_dir']} --out OUT --threads 1",
+                    held_out=summarise(json.loads(metrics_path.read_text())), small_dir=small_dir, latency=latency,
+                    notes=notes)
+    manifest["commands"]["ablation"] = abl["command"]
+    (Path(dest) / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return manifest

@@ -118,6 +118,15 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--steps", type=int, default=1200)
     ab.add_argument("--threads", type=int, default=1)
 
+    sh = sub.add_parser("ship", help="copy one run of an ablation folder into a checkpoint dir with its manifest")
+    sh.add_argument("--ablation", required=True, type=Path, help="an egoflow ablation --out folder")
+    sh.add_argument("--row", required=True, help="the row to ship (flowad, baseline, ...)")
+    sh.add_argument("--seed", type=int, default=0)
+    sh.add_argument("--dest", required=True, type=Path, help="e.g. checkpoints/flowad")
+    sh.add_argument("--config-file", default=None, help="the row's TOML, recorded in the manifest (default: configs/perception/ROW.toml)")
+    sh.add_argument("--small-set", type=Path, default=None,
+                    help="the small held-out set (default: recorded into ABLATION/small_heldout)")
+
     cmp_ = sub.add_parser("compare", help="side-by-side tables and plots of evaluate folders (or of stacks it runs itself)")
     cmp_.add_argument("folders", nargs="*", type=Path, help="result folders of egoflow evaluate")
     cmp_.add_argument("--out", required=True, type=Path)
@@ -299,6 +308,17 @@ def _ablation(args) -> int:
     return 0
 
 
+def _ship(args) -> int:
+    from perception.ship import ship_from_ablation
+
+    man = ship_from_ablation(args.ablation, args.row, args.dest, seed=args.seed, config_file=args.config_file,
+                             small_dir=args.small_set)
+    det = man["metrics"]["held_out"]["detection"]
+    print(f"{args.dest}: {man['size_bytes'] / 1e6:.1f} MB, held-out mAP {det['mAP']:.3f}, NDS {det['NDS']:.3f}; "
+          f"manifest {args.dest / 'manifest.json'}")
+    return 0
+
+
 def _compare(args) -> int:
     from pipeline.compare import markdown, run_compare
 
@@ -348,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     args.argv = argv  # the command line as given, for the records that name their command
-    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "ablation": _ablation, "train": _train, "open-loop": _open_loop, "train-planner": _train_planner, "scenarios": _scenarios}
+    handlers = {"evaluate": _evaluate, "demo": _demo, "collect": _collect, "bench": _bench, "compare": _compare, "ablation": _ablation, "ship": _ship, "train": _train, "open-loop": _open_loop, "train-planner": _train_planner, "scenarios": _scenarios}
     try:
         return handlers[args.command](args)
     except (ValueError, FileNotFoundError, KeyError) as exc:

@@ -88,3 +88,27 @@ def test_cli_gives_module_rows_their_seeds_and_records_the_command(synthetic_dir
         assert seen["seeds"] == (0, 1)
         assert set(seen["row_seeds"]) == set(names[1:]) and set(seen["row_seeds"].values()) == {(0,)}
         assert seen["command"] == "egoflow ablation " + " ".join(args)
+
+
+def test_ship_from_ablation_writes_a_loadable_checkpoint_with_the_ablation_numbers(small_config, synthetic_dir, tmp_path):
+    from perception.model import load_checkpoint
+    from perception.ship import ShipError, ship_from_ablation
+    from pipeline.cli import main
+
+    rows = [("full", small_config), ("base", baseline_config(small_config))]
+    res = run_ablation(synthetic_dir, tmp_path / "abl", rows, seeds=(0,), steps=1, threads=1, bench_frames=3, progress=False,
+                       command="egoflow ablation ...")
+    man = ship_from_ablation(tmp_path / "abl", "full", tmp_path / "ckpt", small_dir=synthetic_dir)
+    saved = json.loads((tmp_path / "ckpt" / "manifest.json").read_text())
+    assert saved == json.loads(json.dumps(man))
+    assert saved["metrics"]["held_out"]["detection"]["mAP"] == res["rows"]["full"]["mAP"]["values"][0]
+    assert saved["metrics"]["latency"]["ratio"] == round(res["rows"]["full"]["latency_ratio"], 3)
+    assert saved["commands"]["ablation"] == "egoflow ablation ..." and saved["seeds"]["train"] == 0
+    model, _ = load_checkpoint(tmp_path / "ckpt" / "model.pt")
+    assert model.config == small_config
+    with pytest.raises(ShipError, match="no row 'typo'"):
+        ship_from_ablation(tmp_path / "abl", "typo", tmp_path / "x", small_dir=synthetic_dir)
+    with pytest.raises(ShipError, match="no seed 3"):
+        ship_from_ablation(tmp_path / "abl", "full", tmp_path / "x", seed=3, small_dir=synthetic_dir)
+    assert main(["ship", "--ablation", str(tmp_path / "nothing"), "--row", "full", "--dest", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
