@@ -208,6 +208,10 @@ def train_planner(perception_checkpoint: Path, data_dir: Path, out_dir: Path, co
     """Cache features, train the head, evaluate on the held-out split, write the checkpoint."""
     torch.manual_seed(seed)
     np.random.seed(seed)
+    # Here, not only where features are computed: with them cached, the head trained on torch's
+    # default thread count, and two trainings side by side on two cores oversubscribed them
+    # (over 4x slower than one thread each).
+    torch.set_num_threads(threads)
     if not Path(perception_checkpoint).is_file():
         raise ValueError(f"--perception {perception_checkpoint}: no such file")
     require_expert_dataset(data_dir)  # before anything is written
