@@ -108,6 +108,19 @@ class ShipError(ValueError):
     """An ablation folder lacks the run, metrics or latency a shipped checkpoint needs."""
 
 
+def _check_config_file(config_file: str | Path, checkpoint: Path) -> None:
+    """The TOML a manifest names must rebuild the run's config (every section, the loss too)."""
+    from perception.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(config_file)
+    except ConfigError as exc:
+        raise ShipError(f"--config-file: {exc}") from None
+    model, _ = load_checkpoint(checkpoint)
+    if cfg != model.config:
+        raise ShipError(f"{config_file} is not the config {checkpoint} was trained with; name the right one with --config-file")
+
+
 def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *, seed: int = 0,
                        config_file: str | None = None, small_dir: str | Path | None = None) -> dict[str, Any]:
     """Ship the `name` row's seed-`seed` run of an `egoflow ablation` folder into dest: its weights,
@@ -128,14 +141,21 @@ def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *,
     metrics_path = run_dir / "metrics.json"
     if not (run_dir / "model.pt").is_file() or not metrics_path.is_file():
         raise ShipError(f"{run_dir}: model.pt or metrics.json missing")
+    res = json.loads(metrics_path.read_text())
+    recorded = rows[name].get("per_seed", {}).get(str(seed), {}).get("mAP")
+    if res.get("steps") != abl.get("steps") or recorded != res.get("detection", {}).get("mAP"):
+        raise ShipError(f"{metrics_path}: not the metrics ablation.json reports for {name!r} seed {seed} "
+                        "(steps or mAP differ; re-run egoflow ablation to bring them together)")
+    config_file = config_file or f"configs/perception/{name}.toml"
+    _check_config_file(config_file, run_dir / "model.pt")
     base = abl.get("baseline_row")
     row = rows[name]
-    latency = {"ms_median": round(row["latency_ms"], 2), "ratio": round(row["latency_ratio"], 3),
-               "baseline_row": base, "baseline_median_ms": round(rows[base]["latency_ms"], 2) if base else None,
+    rnd = lambda v, n: None if v is None else round(v, n)  # no baseline row / NaN timings give None
+    latency = {"ms_median": rnd(row.get("latency_ms"), 2), "ratio": rnd(row.get("latency_ratio"), 3),
+               "baseline_row": base, "baseline_median_ms": rnd(rows[base]["latency_ms"], 2) if base else None,
                "threads": abl["bench_threads"], "frames": abl["bench_frames"], "command": abl["command"],
                "note": "egoflow ablation latency: the row's first seed's weights, random images, six cameras, "
                        "T-frame history cached, rows interleaved in one run (egoflow bench has the authoritative numbers)"}
-    config_file = config_file or f"configs/perception/{name}.toml"
     if small_dir is None:
         small_dir = make_small_heldout(ablation_dir / "small_heldout") \
             if not (ablation_dir / "small_heldout" / "manifest.json").is_file() else ablation_dir / "small_heldout"
@@ -143,11 +163,13 @@ def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *,
              f"metrics.held_out.per_scenario.highway is the issue's 'held-out highway episodes'); objects within "
              f"{abl['max_range_m']:g} m. Row {name!r}, seed {seed}, of the ablation in {ablation_dir} "
              f"({abl['steps']} steps, {abl['threads']} torch thread(s) per training).")
+    extra = f" --extra-data {','.join(abl['extra_data'])}" if abl.get("extra_data") else ""
     manifest = ship(run_dir, dest, config_file=config_file,
-                    train_command=f"egoflow train --data {abl['data_dir']} --config {config_file} --out runs/{name}_s{seed} "
-                                  f"--max-steps {abl['steps']} --seed {seed} --threads {abl['threads']}",
-                    eval_command=f"egoflow open-loop --checkpoint {Path(dest) / 'model.pt'} --data {abl['data_dir']} --out OUT --threads 1",
-                    held_out=summarise(json.loads(metrics_path.read_text())), small_dir=small_dir, latency=latency,
+                    train_command=f"egoflow train --data {abl['data_dir']}{extra} --config {config_file} --out runs/{name}_s{seed} "
+                                  f"--epochs 1000 --max-steps {abl['steps']} --seed {seed} --threads {abl['threads']}",
+                    eval_command=f"egoflow open-loop --checkpoint {Path(dest) / 'model.pt'} --data {abl['data_dir']} --out OUT "
+                                 f"--seed {seed} --threads 1",
+                    held_out=summarise(res), small_dir=small_dir, latency=latency,
                     notes=notes)
     manifest["commands"]["ablation"] = abl["command"]
     (Path(dest) / "manifest.json").write_text(json.dumps(manifest, indent=2))

@@ -98,12 +98,23 @@ def test_ship_from_ablation_writes_a_loadable_checkpoint_with_the_ablation_numbe
     rows = [("full", small_config), ("base", baseline_config(small_config))]
     res = run_ablation(synthetic_dir, tmp_path / "abl", rows, seeds=(0,), steps=1, threads=1, bench_frames=3, progress=False,
                        command="egoflow ablation ...")
-    man = ship_from_ablation(tmp_path / "abl", "full", tmp_path / "ckpt", small_dir=synthetic_dir)
+    def toml(cfg, path):
+        val = lambda v: str(v).lower() if isinstance(v, bool) else (f"[{', '.join(map(repr, v))}]" if isinstance(v, tuple) else repr(v))
+        path.write_text("".join(f"[{sec}]\n" + "".join(f"{k} = {val(v)}\n" for k, v in vars(getattr(cfg, sec)).items())
+                                for sec in ("model", "flow", "loss", "train")))
+        return str(path)
+
+    full_toml = toml(small_config, tmp_path / "full.toml")
+    with pytest.raises(ShipError, match="not the config"):
+        ship_from_ablation(tmp_path / "abl", "full", tmp_path / "x", small_dir=synthetic_dir,
+                           config_file=toml(baseline_config(small_config), tmp_path / "base.toml"))
+    man = ship_from_ablation(tmp_path / "abl", "full", tmp_path / "ckpt", small_dir=synthetic_dir, config_file=full_toml)
     saved = json.loads((tmp_path / "ckpt" / "manifest.json").read_text())
     assert saved == json.loads(json.dumps(man))
     assert saved["metrics"]["held_out"]["detection"]["mAP"] == res["rows"]["full"]["mAP"]["values"][0]
     assert saved["metrics"]["latency"]["ratio"] == round(res["rows"]["full"]["latency_ratio"], 3)
     assert saved["commands"]["ablation"] == "egoflow ablation ..." and saved["seeds"]["train"] == 0
+    assert f"--config {full_toml}" in saved["commands"]["train"] and "--epochs 1000" in saved["commands"]["train"]
     model, _ = load_checkpoint(tmp_path / "ckpt" / "model.pt")
     assert model.config == small_config
     with pytest.raises(ShipError, match="no row 'typo'"):
