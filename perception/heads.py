@@ -286,7 +286,7 @@ class DenseAuxHead(nn.Module):
 
     def __init__(self, dim: int) -> None:
         super().__init__()
-        # Depthwise-separable 3x3: a dense one at stride 4 cost a fifth of a training step.
+        # Depthwise-separable 3x3: a dense 64 -> 32 one has about 7x the multiply-adds per pixel.
         self.net = nn.Sequential(nn.Conv2d(dim, dim, 3, 1, 1, groups=dim), nn.Conv2d(dim, dim // 2, 1), nn.ReLU(inplace=True),
                                  nn.Conv2d(dim // 2, 2, 1))
         nn.init.constant_(self.net[3].bias, 0.0)

@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 
+from perception.config import ConfigError, load_config
 from perception.evaluate import evaluate
 from perception.model import FlowADModel, count_parameters, load_checkpoint, save_checkpoint
 
@@ -28,6 +29,10 @@ SMALL_SET = {"scenarios": ["highway"], "episodes": 1, "seed": 203, "max_steps": 
 SMALL_SET_CODE = ('perception.ship.make_small_heldout(OUT)  # = run_collect(CollectRequest(("highway",), 1, 203, OUT, '
                   'max_steps=40)) with the idm expert; perception.ship.small_set_metrics(model, OUT)')
 KEYS = {"detection": ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE"), "motion": ("minADE", "minFDE", "MR")}
+
+
+class ShipError(ValueError):
+    """A run cannot be shipped: a missing run, metrics or latency, or a config file that does not rebuild it."""
 
 
 def make_small_heldout(out_dir: str | Path, expert: str = "idm") -> Path:
@@ -76,6 +81,14 @@ def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_comma
     """Copy run_dir/model.pt (weights only) to dest/model.pt and write dest/manifest.json."""
     run_dir, dest = Path(run_dir), Path(dest)
     model, extra = load_checkpoint(run_dir / "model.pt")
+    # The TOML the manifest names must rebuild the run's config, every section (the loss too:
+    # load_checkpoint compares only model and flow), before anything is written.
+    try:
+        named = load_config(config_file)
+    except ConfigError as exc:
+        raise ShipError(f"config file: {exc}") from None
+    if named != model.config:
+        raise ShipError(f"{config_file} is not the config {run_dir / 'model.pt'} was trained with; name the right one (--config-file)")
     dest.mkdir(parents=True, exist_ok=True)
     save_checkpoint(dest / "model.pt", model, extra={k: extra[k] for k in ("steps", "seed", "wall_s", "command")
                                                      if k in extra})
@@ -104,23 +117,6 @@ def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_comma
     return manifest
 
 
-class ShipError(ValueError):
-    """An ablation folder lacks the run, metrics or latency a shipped checkpoint needs."""
-
-
-def _check_config_file(config_file: str | Path, checkpoint: Path) -> None:
-    """The TOML a manifest names must rebuild the run's config (every section, the loss too)."""
-    from perception.config import ConfigError, load_config
-
-    try:
-        cfg = load_config(config_file)
-    except ConfigError as exc:
-        raise ShipError(f"--config-file: {exc}") from None
-    model, _ = load_checkpoint(checkpoint)
-    if cfg != model.config:
-        raise ShipError(f"{config_file} is not the config {checkpoint} was trained with; name the right one with --config-file")
-
-
 def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *, seed: int = 0,
                        config_file: str | None = None, small_dir: str | Path | None = None) -> dict[str, Any]:
     """Ship the `name` row's seed-`seed` run of an `egoflow ablation` folder into dest: its weights,
@@ -147,7 +143,6 @@ def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *,
         raise ShipError(f"{metrics_path}: not the metrics ablation.json reports for {name!r} seed {seed} "
                         "(steps or mAP differ; re-run egoflow ablation to bring them together)")
     config_file = config_file or f"configs/perception/{name}.toml"
-    _check_config_file(config_file, run_dir / "model.pt")
     base = abl.get("baseline_row")
     row = rows[name]
     rnd = lambda v, n: None if v is None else round(v, n)  # no baseline row / NaN timings give None
