@@ -67,29 +67,38 @@ class ObjectFlowEnhancement(nn.Module):
         # softmax, as -inf would give, without NaN rows for queries that cover no unit at all
         # (their output is zeroed below). Fewer tensor ops than masking: this runs per layer.
         bias = torch.where(covered, 0.0, -1e9).to(q.dtype)[:, None]  # (B, 1, M, S)
-        attn = torch.softmax(torch.add(bias, q @ k.transpose(-1, -2), alpha=1.0 / math.sqrt(d)), dim=-1)
+        if torch.is_grad_enabled():
+            attn = torch.softmax(torch.add(bias, q @ k.transpose(-1, -2), alpha=1.0 / math.sqrt(d)), dim=-1)
+            out = attn @ v
+        else:
+            # Inference: the fused kernel, one op instead of four (measured faster here, unlike
+            # the unmasked tiny sequences of `partition.attention`); the same formula, so the
+            # training path above stays bit-identical to the one the checkpoints were trained with.
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
         any_cov = covered.any(-1, keepdim=True).to(q.dtype)  # (B, M, 1)
-        out = (attn @ v).transpose(1, 2).reshape(B, M, C) * any_cov
-        return query + self.out(out)
+        return query + self.out(out.transpose(1, 2).reshape(B, M, C) * any_cov)
 
 
-def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, unit_hits: dict[int, torch.Tensor], *,
-                  image_width: int, num_cameras: int, num_queries: int) -> torch.Tensor:
+def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, unit_lookup: dict[int, torch.Tensor], *,
+                  image_width: int, num_cameras: int, num_queries: int, num_units: int) -> torch.Tensor:
     """Which flow units cover a query's projected points: (B, M, L U) bool over the flow levels.
 
-    uv (B, M P, 2) [pixels] in camera cam (B, M P), valid (B, M P); unit_hits[level] (B, N w_l + 1, U)
-    one-hot unit per ring column, its last row all False (PartitionGeometry.col_unit_hits).
+    uv (B, M P, 2) [pixels] in camera cam (B, M P), valid (B, M P); unit_lookup[level] (B, N w_l + 1)
+    long unit per ring column, num_units (U) for none and in its last column
+    (PartitionGeometry.col_unit_lookup).
     """
     B, MP = cam.shape
     masks = []
-    for _, table in sorted(unit_hits.items()):
-        W, U = table.shape[1] - 1, table.shape[2]
+    for _, table in sorted(unit_lookup.items()):
+        W = table.shape[1] - 1
         w = W // num_cameras
-        # Truncation is the floor here: valid points have uv >= 0; the others go to the empty row.
+        # Truncation is the floor here: valid points have uv >= 0; the others go to the last column.
         col = (uv[..., 0] * (w / image_width)).long().clamp_(0, w - 1).add_(cam, alpha=w)  # ring column
         col = torch.where(valid, col, W)
-        hits = torch.gather(table, 1, col[..., None].expand(B, MP, U))  # (B, M P, U)
-        masks.append(hits.view(B, num_queries, -1, U).any(2))
+        unit = torch.gather(table, 1, col).view(B, num_queries, -1)  # (B, M, P), U: none
+        # One scatter into U + 1 slots (the last collects "none") instead of gathering one-hot rows.
+        hits = torch.zeros(B, num_queries, num_units + 1, dtype=torch.bool).scatter_(2, unit, True)
+        masks.append(hits[..., :num_units])
     return masks[0] if len(masks) == 1 else torch.cat(masks, dim=-1)
 
 
@@ -170,8 +179,8 @@ class DecoderLayer(nn.Module):
         query = query + self.sample_proj(self.norm2(agg))
 
         if self.enhance is not None and (ctx.get("flow_tokens") is not None or flow_kv is not None):
-            covered = covered_units(uv_sel[:, -1], cam[:, -1], any_valid[:, -1], ctx["unit_hits"], image_width=W_img,
-                                    num_cameras=N, num_queries=M)
+            covered = covered_units(uv_sel[:, -1], cam[:, -1], any_valid[:, -1], ctx["unit_lookup"], image_width=W_img,
+                                    num_cameras=N, num_queries=M, num_units=ctx["num_units"])
             query = self.enhance(query, ctx.get("flow_tokens"), covered, kv=flow_kv)
 
         query = query + self.ffn(query)

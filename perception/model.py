@@ -213,7 +213,7 @@ class FlowADModel(nn.Module):
         B, N = cur.feats[0].shape[:2]
         flats_cur = list(cur.flats)
         aux: dict[str, torch.Tensor] = {}
-        flow_tokens, flow_kv, unit_hits = None, None, {}
+        flow_tokens, flow_kv, unit_lookup = None, None, {}
         if self.flow_levels:
             tok = cur.tokens  # (B, L, 2, Kh, R, C)
             Lf, R, C = tok.shape[1], tok.shape[4], tok.shape[5]
@@ -254,7 +254,7 @@ class FlowADModel(nn.Module):
                     flow_tokens = (self.unit_proj(summary.reshape(B, Lf, self.U, C)) + self.unit_embed).reshape(B, -1, C)
                 else:
                     flow_kv = self._enhancement_kv(summary.reshape(B, Lf * self.U, C))
-                unit_hits = {lvl: cur.geoms[lvl].col_unit_hits for lvl in self.flow_levels}
+                unit_lookup = {lvl: cur.geoms[lvl].col_unit_lookup for lvl in self.flow_levels}
 
         planning = self._planning_context(cur, flats_cur, summary if self.flow_levels else None) if scene_features else None
 
@@ -279,7 +279,8 @@ class FlowADModel(nn.Module):
             "proj": intr @ extr[..., :3, :],
             "image_size": (m.image_height, m.image_width),
             "flow_tokens": flow_tokens,
-            "unit_hits": unit_hits,
+            "unit_lookup": unit_lookup,
+            "num_units": self.U,
         }
         if T != m.num_frames:
             raise ValueError(f"decode needs {m.num_frames} frames (model.num_frames), got {T}")

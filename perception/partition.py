@@ -47,8 +47,9 @@ class PartitionGeometry:
     geometry): sample_i0 / sample_i1 (B, 2 Kh P) long ring columns either side of each sample,
     sample_frac (B, 2 Kh P) float weight of i1, whole_columns (all fractions 0: a plain gather),
     col_covered (B, W) bool where a unit covers the column, col_weight the same as float,
-    col_unit_hits (B, W + 1, 2 Kh) bool one-hot of col_unit with an all-False row W (for points
-    that fall on no view: the object enhancement's covered-unit lookup).
+    col_unit_lookup (B, W + 1) long: col_unit with 2 Kh ("no unit") where none covers the column,
+    and an extra column W holding 2 Kh too (for points that fall on no view): the object
+    enhancement's covered-unit lookup.
     """
 
     boundary: torch.Tensor
@@ -63,7 +64,7 @@ class PartitionGeometry:
     whole_columns: bool
     col_covered: torch.Tensor
     col_weight: torch.Tensor
-    col_unit_hits: torch.Tensor
+    col_unit_lookup: torch.Tensor
 
 
 def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_right: torch.Tensor, *,
@@ -104,13 +105,14 @@ def partition_geometry(boundary: torch.Tensor, size_left: torch.Tensor, size_rig
     i0 = torch.remainder(x0.long(), W)
     return PartitionGeometry(boundary.long(), size_left.long(), size_right.long(), sample_pos, col_index, col_unit,
                              i0, torch.remainder(i0 + 1, W), frac, bool((frac == 0).all()), covered,
-                             covered.to(torch.float32), column_unit_hits(col_unit, 2 * Kh))
+                             covered.to(torch.float32), column_unit_lookup(col_unit, 2 * Kh))
 
 
-def column_unit_hits(col_unit: torch.Tensor, num_units: int) -> torch.Tensor:
-    """col_unit (B, W) long (-1: no unit) -> (B, W + 1, num_units) bool one-hot rows, row W all False."""
-    hits = col_unit[..., None] == torch.arange(num_units)
-    return torch.cat([hits, hits.new_zeros(hits.shape[0], 1, num_units)], dim=1)
+def column_unit_lookup(col_unit: torch.Tensor, num_units: int) -> torch.Tensor:
+    """col_unit (B, W) long (-1: no unit) -> (B, W + 1) long, num_units where no unit covers the
+    column and in the extra last column W."""
+    none = torch.full_like(col_unit[:, :1], num_units)
+    return torch.cat([torch.where(col_unit < 0, none, col_unit), none], dim=1)
 
 
 def extract_units(ring: torch.Tensor, geom: PartitionGeometry) -> torch.Tensor:

@@ -295,7 +295,7 @@ def test_anchor_jitter_rejects_bad_values(bad):
 
 def test_covered_units_match_a_per_point_lookup():
     from perception.heads import covered_units
-    from perception.partition import column_unit_hits
+    from perception.partition import column_unit_lookup
 
     torch.manual_seed(0)
     B, M, P, N, w, U, width = 2, 5, 4, 6, 4, 6, 128
@@ -303,8 +303,8 @@ def test_covered_units_match_a_per_point_lookup():
     uv = torch.rand(B, M * P, 2) * torch.tensor([width, 64.0])
     cam = torch.randint(0, N, (B, M * P))
     valid = torch.rand(B, M * P) > 0.3
-    got = covered_units(uv, cam, valid, {3: column_unit_hits(col_unit, U)}, image_width=width, num_cameras=N,
-                        num_queries=M)
+    got = covered_units(uv, cam, valid, {3: column_unit_lookup(col_unit, U)}, image_width=width, num_cameras=N,
+                        num_queries=M, num_units=U)
     want = torch.zeros(B, M, U, dtype=torch.bool)
     for b in range(B):
         for i in range(M * P):
