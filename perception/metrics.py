@@ -244,6 +244,40 @@ def lateral_column_bias(frames: list[FrameDetections], column_spacing_m: float, 
             "between_columns": part(between), "on_columns": part(~between)}
 
 
+def range_bias_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0, 50.0),
+                        score_threshold: float = 0.3, match_radius_m: float = 4.0) -> dict[str, Any]:
+    """Are cars reported too far or too near? For each ground-truth car, the nearest detection
+    (score >= score_threshold) whose centre lies closer than match_radius_m [m]; its signed radial
+    error, detection range minus truth range [m] (> 0: reported too far), by the truth's range bin
+    [lo, hi) (the last one closed). Returns {"<lo>-<hi> m": {n (matched), range_error_median_m,
+    range_error_mean_m, too_far_fraction}} and the matching parameters. A planner brakes late for
+    a car reported too far; the AP's centre-distance thresholds do not say which way a box is off.
+    The radius is wider than recall_by_range's so that the errors it measures are not cut off at
+    2 m. A diagnostic, not a metrics.md metric."""
+    errs: list[tuple[float, float]] = []  # (truth range, signed radial error)
+    for f in frames:
+        pred = f.pred_boxes[f.pred_scores >= score_threshold]
+        if not len(f.gt_boxes) or not len(pred):
+            continue
+        rng_g = np.hypot(f.gt_boxes[:, 0], f.gt_boxes[:, 1])
+        rng_p = np.hypot(pred[:, 0], pred[:, 1])
+        d = np.hypot(f.gt_boxes[:, None, 0] - pred[None, :, 0], f.gt_boxes[:, None, 1] - pred[None, :, 1])
+        best = d.argmin(axis=1)
+        ok = d[np.arange(len(best)), best] < match_radius_m
+        errs.extend(zip(rng_g[ok].tolist(), (rng_p[best[ok]] - rng_g[ok]).tolist()))
+    arr = np.asarray(errs, float).reshape(-1, 2)
+    out: dict[str, Any] = {"score_threshold": score_threshold, "match_radius_m": match_radius_m}
+    last = len(range_bins_m) - 2
+    for i, (lo, hi) in enumerate(zip(range_bins_m[:-1], range_bins_m[1:])):
+        m = (arr[:, 0] >= lo) & ((arr[:, 0] <= hi) if i == last else (arr[:, 0] < hi))
+        e = arr[m, 1]
+        out[f"{lo:g}-{hi:g} m"] = {"n": int(m.sum()),
+                                   "range_error_median_m": float(np.median(e)) if len(e) else None,
+                                   "range_error_mean_m": float(np.mean(e)) if len(e) else None,
+                                   "too_far_fraction": float(np.mean(e > 0)) if len(e) else None}
+    return out
+
+
 def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0, 50.0),
                     score_threshold: float = 0.3, match_radius_m: float = 2.0) -> dict[str, Any]:
     """How often a ground-truth car is found, by its range from the ego. Per frame, each truth is

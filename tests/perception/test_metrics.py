@@ -137,3 +137,29 @@ def test_recall_by_range_counts_each_truth_once_per_range_bin():
     # A truth at exactly 50 m counts in the last bin; a detection exactly 2 m off does not match.
     edge = recall_by_range([FrameDetections(np.array([box(50, 2.0)]), np.array([0.9]), np.array([box(50, 0)]))])
     assert edge["30-50 m"] == {"n": 1, "recall": 0.0, "centre_error_median_m": None}
+
+
+def test_range_bias_by_range_signs_the_radial_error_per_truth_range_bin():
+    from perception.metrics import range_bias_by_range
+
+    def box(x, y):
+        return [x, y, 0.75, 5, 2, 1.5, 0, 0, 0]
+
+    # A near car reported 3 m too far; at 10-20 m one too far (along its ray) and one too near; a
+    # car behind 2.5 m too far (range grows backwards too); the 40 m car's only detection is 5 m
+    # off (beyond the 4 m radius); a faint detection beside the 15 m car does not count.
+    gt = np.array([box(6, 0), box(8, 8), box(15, -4), box(-25, 0), box(40, 0)])
+    pred = np.array([box(9, 0), box(9, 9), box(13, -4), box(-27.5, 0), box(45, 0), box(15.2, -4)])
+    scores = np.array([0.9, 0.9, 0.9, 0.9, 0.9, 0.1])
+    res = range_bias_by_range([FrameDetections(pred, scores, gt)])
+    assert res["0-10 m"] == {"n": 1, "range_error_median_m": pytest.approx(3.0), "range_error_mean_m": pytest.approx(3.0),
+                             "too_far_fraction": 1.0}
+    far, near = np.hypot(9, 9) - np.hypot(8, 8), np.hypot(13, 4) - np.hypot(15, 4)
+    assert res["10-20 m"] == {"n": 2, "range_error_median_m": pytest.approx((far + near) / 2),
+                              "range_error_mean_m": pytest.approx((far + near) / 2), "too_far_fraction": 0.5}
+    assert res["20-30 m"]["n"] == 1 and res["20-30 m"]["range_error_median_m"] == pytest.approx(2.5)
+    assert res["30-50 m"] == {"n": 0, "range_error_median_m": None, "range_error_mean_m": None, "too_far_fraction": None}
+    assert (res["score_threshold"], res["match_radius_m"]) == (0.3, 4.0)
+    # No detections at all: every bin empty, no error.
+    empty = range_bias_by_range([FrameDetections(np.zeros((0, 9)), np.zeros(0), gt)])
+    assert all(empty[k]["n"] == 0 for k in ("0-10 m", "10-20 m", "20-30 m", "30-50 m"))
