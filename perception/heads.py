@@ -97,7 +97,7 @@ def covered_units(uv: torch.Tensor, cam: torch.Tensor, valid: torch.Tensor, unit
         col = torch.where(valid, col, W)
         unit = torch.gather(table, 1, col).view(B, num_queries, -1)  # (B, M, P), U: none
         # One scatter into U + 1 slots (the last collects "none") instead of gathering one-hot rows.
-        hits = torch.zeros(B, num_queries, num_units + 1, dtype=torch.bool).scatter_(2, unit, True)
+        hits = torch.zeros(B, num_queries, num_units + 1, dtype=torch.bool, device=unit.device).scatter_(2, unit, True)
         masks.append(hits[..., :num_units])
     return masks[0] if len(masks) == 1 else torch.cat(masks, dim=-1)
 

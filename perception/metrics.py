@@ -244,11 +244,40 @@ def lateral_column_bias(frames: list[FrameDetections], column_spacing_m: float, 
             "between_columns": part(between), "on_columns": part(~between)}
 
 
+def _range_bins(ranges: np.ndarray, bins_m: tuple[float, ...]):
+    """("<lo>-<hi> m", mask) per range bin [lo, hi), the last one closed (as _in_range keeps a truth
+    at exactly the detection range)."""
+    last = len(bins_m) - 2
+    for i, (lo, hi) in enumerate(zip(bins_m[:-1], bins_m[1:])):
+        yield f"{lo:g}-{hi:g} m", (ranges >= lo) & ((ranges <= hi) if i == last else (ranges < hi))
+
+
+def _greedy_centre_pairs(gt: np.ndarray, pred: np.ndarray, radius_m: float) -> list[tuple[int, int, float]]:
+    """One-to-one pairs (truth index, detection index, centre distance [m]) of one frame, nearest
+    pairs first, distances strictly below radius_m."""
+    if not len(gt) or not len(pred):
+        return []
+    d = np.hypot(gt[:, None, 0] - pred[None, :, 0], gt[:, None, 1] - pred[None, :, 1])
+    gi, pi = np.unravel_index(np.argsort(d, axis=None), d.shape)
+    used_g, used_p, pairs = set(), set(), []
+    for g, q in zip(gi, pi):
+        if d[g, q] >= radius_m:
+            break
+        if g in used_g or q in used_p:
+            continue
+        used_g.add(g)
+        used_p.add(q)
+        pairs.append((int(g), int(q), float(d[g, q])))
+    return pairs
+
+
 def range_bias_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0, 50.0),
                         score_threshold: float = 0.3, match_radius_m: float = 4.0) -> dict[str, Any]:
-    """Are cars reported too far or too near? For each ground-truth car, the nearest detection
-    (score >= score_threshold) whose centre lies closer than match_radius_m [m]; its signed radial
-    error, detection range minus truth range [m] (> 0: reported too far), by the truth's range bin
+    """Are cars reported too far or too near? Per frame, truths and detections (score >=
+    score_threshold) are paired one to one, nearest pairs first, centres closer than
+    match_radius_m [m] (as recall_by_range: a missed car does not borrow its neighbour's
+    detection); each pair's signed radial error, detection range minus truth range [m] (> 0:
+    reported too far), by the truth's range bin
     [lo, hi) (the last one closed). Returns {"<lo>-<hi> m": {n (matched), range_error_median_m,
     range_error_mean_m, too_far_fraction}} and the matching parameters. A planner brakes late for
     a car reported too far; the AP's centre-distance thresholds do not say which way a box is off.
@@ -261,20 +290,16 @@ def range_bias_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[fl
             continue
         rng_g = np.hypot(f.gt_boxes[:, 0], f.gt_boxes[:, 1])
         rng_p = np.hypot(pred[:, 0], pred[:, 1])
-        d = np.hypot(f.gt_boxes[:, None, 0] - pred[None, :, 0], f.gt_boxes[:, None, 1] - pred[None, :, 1])
-        best = d.argmin(axis=1)
-        ok = d[np.arange(len(best)), best] < match_radius_m
-        errs.extend(zip(rng_g[ok].tolist(), (rng_p[best[ok]] - rng_g[ok]).tolist()))
+        pairs = _greedy_centre_pairs(f.gt_boxes, pred, match_radius_m)
+        errs.extend((float(rng_g[g]), float(rng_p[q] - rng_g[g])) for g, q, _ in pairs)
     arr = np.asarray(errs, float).reshape(-1, 2)
     out: dict[str, Any] = {"score_threshold": score_threshold, "match_radius_m": match_radius_m}
-    last = len(range_bins_m) - 2
-    for i, (lo, hi) in enumerate(zip(range_bins_m[:-1], range_bins_m[1:])):
-        m = (arr[:, 0] >= lo) & ((arr[:, 0] <= hi) if i == last else (arr[:, 0] < hi))
+    for name, m in _range_bins(arr[:, 0], range_bins_m):
         e = arr[m, 1]
-        out[f"{lo:g}-{hi:g} m"] = {"n": int(m.sum()),
-                                   "range_error_median_m": float(np.median(e)) if len(e) else None,
-                                   "range_error_mean_m": float(np.mean(e)) if len(e) else None,
-                                   "too_far_fraction": float(np.mean(e > 0)) if len(e) else None}
+        out[name] = {"n": int(m.sum()),
+                     "range_error_median_m": float(np.median(e)) if len(e) else None,
+                     "range_error_mean_m": float(np.mean(e)) if len(e) else None,
+                     "too_far_fraction": float(np.mean(e > 0)) if len(e) else None}
     return out
 
 
@@ -295,25 +320,13 @@ def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float,
         pred = f.pred_boxes[f.pred_scores >= score_threshold]
         rng = np.hypot(f.gt_boxes[:, 0], f.gt_boxes[:, 1])
         err = np.full(len(f.gt_boxes), np.inf)
-        if len(pred):
-            d = np.hypot(f.gt_boxes[:, None, 0] - pred[None, :, 0], f.gt_boxes[:, None, 1] - pred[None, :, 1])
-            gi, pi = np.unravel_index(np.argsort(d, axis=None), d.shape)
-            used_g, used_p = set(), set()
-            for g, q in zip(gi, pi):
-                if d[g, q] >= match_radius_m:
-                    break
-                if g in used_g or q in used_p:
-                    continue
-                used_g.add(g)
-                used_p.add(q)
-                err[g] = d[g, q]
+        for g, _, dist in _greedy_centre_pairs(f.gt_boxes, pred, match_radius_m):
+            err[g] = dist
         found.extend(zip(rng.tolist(), err.tolist()))
     arr = np.asarray(found, float).reshape(-1, 2)
     out: dict[str, Any] = {"score_threshold": score_threshold, "match_radius_m": match_radius_m}
-    last = len(range_bins_m) - 2
-    for i, (lo, hi) in enumerate(zip(range_bins_m[:-1], range_bins_m[1:])):
-        m = (arr[:, 0] >= lo) & ((arr[:, 0] <= hi) if i == last else (arr[:, 0] < hi))
+    for name, m in _range_bins(arr[:, 0], range_bins_m):
         hit = arr[m, 1][np.isfinite(arr[m, 1])]
-        out[f"{lo:g}-{hi:g} m"] = {"n": int(m.sum()), "recall": float(len(hit) / m.sum()) if m.any() else None,
-                                   "centre_error_median_m": float(np.median(hit)) if len(hit) else None}
+        out[name] = {"n": int(m.sum()), "recall": float(len(hit) / m.sum()) if m.any() else None,
+                     "centre_error_median_m": float(np.median(hit)) if len(hit) else None}
     return out

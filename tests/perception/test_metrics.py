@@ -160,6 +160,14 @@ def test_range_bias_by_range_signs_the_radial_error_per_truth_range_bin():
     assert res["20-30 m"]["n"] == 1 and res["20-30 m"]["range_error_median_m"] == pytest.approx(2.5)
     assert res["30-50 m"] == {"n": 0, "range_error_median_m": None, "range_error_mean_m": None, "too_far_fraction": None}
     assert (res["score_threshold"], res["match_radius_m"]) == (0.3, 4.0)
+    # Two cars side by side, one detected: the missed one does not borrow its neighbour's
+    # detection (one-to-one pairs); three errors in a bin give a median apart from the mean.
+    pair = range_bias_by_range([FrameDetections(np.array([box(20.5, 0)]), np.array([0.9]), np.array([box(20, 0), box(20, 3.5)]))])
+    assert pair["20-30 m"]["n"] == 1 and pair["20-30 m"]["range_error_median_m"] == pytest.approx(0.5)
+    three = range_bias_by_range([FrameDetections(np.array([box(x, 0)]), np.array([0.9]), np.array([box(25, 0)]))
+                                 for x in (25.5, 26.0, 28.0)])
+    assert three["20-30 m"]["range_error_median_m"] == pytest.approx(1.0)
+    assert three["20-30 m"]["range_error_mean_m"] == pytest.approx(4.5 / 3)
     # No detections at all: every bin empty, no error.
     empty = range_bias_by_range([FrameDetections(np.zeros((0, 9)), np.zeros(0), gt)])
     assert all(empty[k]["n"] == 0 for k in ("0-10 m", "10-20 m", "20-30 m", "30-50 m"))

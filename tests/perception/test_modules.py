@@ -149,6 +149,11 @@ def test_object_enhancement_equals_masked_softmax_attention():
     ref = (attn @ v).transpose(1, 2).reshape(2, 5, 16) * covered.any(-1, keepdim=True)
     assert torch.allclose(out, q + enh.out(ref), atol=1e-6)
     assert torch.allclose(out[0, 1], q[0, 1] + enh.out.bias)
+    # Inference (no grad) takes the fused kernel: the same values, the empty query unchanged too.
+    with torch.no_grad():
+        fast = enh(q, tokens, covered)
+    assert torch.allclose(fast, out, atol=1e-6)
+    assert torch.allclose(fast[0, 1], q[0, 1] + enh.out.bias)
 
 
 def test_gru_with_constant_hidden_equals_grucell_and_follows_parameter_changes():
