@@ -12,5 +12,5 @@ def test_perception_bench_smoke():
     cfg = PerceptionConfig()
     cfg = cfg.replace(model=dataclasses.replace(cfg.model, num_queries=8, anchor_grid=(4, 2)))
     res = run_perception_bench(n=5, warmup=1, config=cfg)
-    assert set(res) >= {"flow_median_ms", "baseline_median_ms", "ratio"}
-    assert res["flow_median_ms"] > 0 and res["baseline_median_ms"] > 0
+    assert set(res) >= {"flow_median_ms", "baseline_median_ms", "ratio", "paired_ratio_median"}
+    assert res["flow_median_ms"] > 0 and res["baseline_median_ms"] > 0 and res["frames"] == 5
