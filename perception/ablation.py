@@ -30,7 +30,6 @@ import torch
 
 from perception.config import PerceptionConfig, baseline_config, load_config
 from perception.evaluate import evaluate
-from perception.inference import FlowADPerception
 from perception.model import load_checkpoint
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "perception"
@@ -103,19 +102,19 @@ def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: 
 
 def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0) -> dict[str, float]:
     """Median per-frame latency [ms] of each model's FlowADPerception.step (six cameras, history
-    cached), interleaved in rounds on one run so machine-load drift hits every row alike."""
-    from benchmarks.perception_bench import _time_steps
+    cached), the models taking turns frame by frame on one run so machine-load drift hits every
+    row alike; frames are the camera rig's renders of a highway-env scene when the models use the
+    default rig (as the `full` stack sees), random images otherwise."""
+    from benchmarks.perception_bench import bench_inputs, interleaved_latencies
 
     prev = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        times: dict[str, list[float]] = {k: [] for k in models}
-        rounds = 5
-        per = max(1, math.ceil(frames / rounds))
-        percs = {k: FlowADPerception(m, score_threshold=0.0, scene_features=False) for k, m in models.items()}
-        for r in range(rounds):
-            for k, p in percs.items():
-                times[k] += _time_steps(p, per, 8 if r == 0 else 3, seed)
+        config = next(iter(models.values())).config
+        m = config.model
+        images = "rendered" if (m.image_height, m.image_width, m.num_cameras) == (64, 128, 6) else "noise"
+        warmup = 8
+        times = interleaved_latencies(models, bench_inputs(config, warmup + frames, seed, images), warmup)
         return {k: statistics.median(v) for k, v in times.items()}
     finally:
         torch.set_num_threads(prev)
