@@ -93,7 +93,7 @@ def test_losses_fall_when_overfitting_one_batch():
         opt.zero_grad()
         total.backward()
         opt.step()
-    assert float(losses["planning_l1"]) < 0.3 * first["planning_l1"]
+    assert float(losses["planning_l1"].detach()) < 0.3 * first["planning_l1"]
     assert float(losses["planning_cls"]) < first["planning_cls"]
 
 
