@@ -110,6 +110,10 @@ def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0)
     prev = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
+        rigs = {k: (v.config.model.image_height, v.config.model.image_width, v.config.model.num_cameras)
+                for k, v in models.items()}
+        if len(set(rigs.values())) > 1:
+            raise ValueError(f"ablation rows must share one camera rig (image height, width, cameras) to be timed on the same frames; got {rigs}")
         config = next(iter(models.values())).config
         m = config.model
         images = "rendered" if (m.image_height, m.image_width, m.num_cameras) == (64, 128, 6) else "noise"

@@ -71,9 +71,10 @@ class ObjectFlowEnhancement(nn.Module):
             attn = torch.softmax(torch.add(bias, q @ k.transpose(-1, -2), alpha=1.0 / math.sqrt(d)), dim=-1)
             out = attn @ v
         else:
-            # Inference: the fused kernel, one op instead of four (measured faster here, unlike
-            # the unmasked tiny sequences of `partition.attention`); the same formula, so the
-            # training path above stays bit-identical to the one the checkpoints were trained with.
+            # Inference: the fused kernel, one op instead of four (no whole-frame gain measurable
+            # in the interleaved bench, but fewer ops; unlike the unmasked tiny sequences of
+            # `partition.attention`, it is not slower here); the same formula, so the training
+            # path above stays bit-identical to the one the checkpoints were trained with.
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
         any_cov = covered.any(-1, keepdim=True).to(q.dtype)  # (B, M, 1)
         return query + self.out(out.transpose(1, 2).reshape(B, M, C) * any_cov)

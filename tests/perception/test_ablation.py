@@ -123,3 +123,16 @@ def test_ship_from_ablation_writes_a_loadable_checkpoint_with_the_ablation_numbe
         ship_from_ablation(tmp_path / "abl", "full", tmp_path / "x", seed=3, small_dir=synthetic_dir)
     assert main(["ship", "--ablation", str(tmp_path / "nothing"), "--row", "full", "--dest", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_latencies_refuse_rows_with_different_camera_rigs():
+    import dataclasses
+
+    from perception.ablation import _latencies
+    from perception.config import PerceptionConfig
+    from perception.model import FlowADModel
+
+    cfg = PerceptionConfig()
+    small = cfg.replace(model=dataclasses.replace(cfg.model, image_height=32, image_width=64))
+    with pytest.raises(ValueError, match="one camera rig"):
+        _latencies({"a": FlowADModel(cfg), "b": FlowADModel(small)}, frames=1, threads=1)
