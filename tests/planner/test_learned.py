@@ -94,7 +94,7 @@ def test_losses_fall_when_overfitting_one_batch():
         total.backward()
         opt.step()
     assert float(losses["planning_l1"].detach()) < 0.3 * first["planning_l1"]
-    assert float(losses["planning_cls"]) < first["planning_cls"]
+    assert float(losses["planning_cls"].detach()) < first["planning_cls"]
 
 
 def test_collision_rescore_penalises_only_colliding_modes():
