@@ -80,13 +80,19 @@ def _timed_step(perc: FlowADPerception, args) -> float:
     return (time.perf_counter() - t0) * 1000
 
 
+def uses_default_rig(config: PerceptionConfig) -> bool:
+    """Whether the model sees the default camera rig's frames (six 64 x 128 cameras), which the
+    rendered bench frames are."""
+    m = config.model
+    return (m.image_height, m.image_width, m.num_cameras) == (64, 128, 6)
+
+
 def bench_inputs(config: PerceptionConfig, n: int, seed: int, images: str = "rendered") -> list[tuple]:
     """n frames as `FlowADPerception.step` arguments: "rendered" (a highway-env scene through the
     default rig; the config must be the default rig's) or "noise" (random images, any rig)."""
     if images not in ("rendered", "noise"):
         raise ValueError(f"images must be 'rendered' or 'noise', got {images!r}")
-    m = config.model
-    if images == "rendered" and (m.image_height, m.image_width, m.num_cameras) != (64, 128, 6):
+    if images == "rendered" and not uses_default_rig(config):
         raise ValueError("rendered images are the default rig's (six 64 x 128 cameras); use images='noise' for this config")
     return _rendered_inputs(n, seed) if images == "rendered" else _noise_inputs(config, n, seed)
 
@@ -125,6 +131,8 @@ def run_perception_bench(n: int = 50, *, warmup: int = 10, threads: int = 1, see
     flow / baseline ratio."""
     if weights not in ("shipped", "random"):
         raise ValueError(f"weights must be 'shipped' or 'random', got {weights!r}")
+    if n < 1 or warmup < 0:
+        raise ValueError(f"need n >= 1 timed frames and warmup >= 0, got n={n}, warmup={warmup}")
     if weights == "shipped" and config is not None:
         raise ValueError("a config applies to random weights only (the shipped checkpoints carry their own)")
     prev = torch.get_num_threads()
@@ -163,9 +171,13 @@ def main() -> None:
     ap.add_argument("--weights", choices=("shipped", "random"), default=None, help="default: shipped, random with --config")
     ap.add_argument("--images", choices=("rendered", "noise"), default="rendered")
     args = ap.parse_args()
-    cfg = load_config(args.config) if args.config else None
-    weights = args.weights or ("random" if cfg is not None else "shipped")
-    print(json.dumps(run_perception_bench(args.n, config=cfg, weights=weights, images=args.images), indent=2))
+    try:
+        cfg = load_config(args.config) if args.config else None
+        weights = args.weights or ("random" if cfg is not None else "shipped")
+        res = run_perception_bench(args.n, config=cfg, weights=weights, images=args.images)
+    except (ValueError, FileNotFoundError) as e:
+        ap.error(str(e))  # one line, exit 2
+    print(json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":

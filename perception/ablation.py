@@ -105,7 +105,7 @@ def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0)
     cached), the models taking turns frame by frame on one run so machine-load drift hits every
     row alike; frames are the camera rig's renders of a highway-env scene when the models use the
     default rig (as the `full` stack sees), random images otherwise."""
-    from benchmarks.perception_bench import bench_inputs, interleaved_latencies
+    from benchmarks.perception_bench import bench_inputs, interleaved_latencies, uses_default_rig
 
     prev = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -115,8 +115,7 @@ def _latencies(models: dict[str, Any], frames: int, threads: int, seed: int = 0)
         if len(set(rigs.values())) > 1:
             raise ValueError(f"ablation rows must share one camera rig (image height, width, cameras) to be timed on the same frames; got {rigs}")
         config = next(iter(models.values())).config
-        m = config.model
-        images = "rendered" if (m.image_height, m.image_width, m.num_cameras) == (64, 128, 6) else "noise"
+        images = "rendered" if uses_default_rig(config) else "noise"
         warmup = 8
         times = interleaved_latencies(models, bench_inputs(config, warmup + frames, seed, images), warmup)
         return {k: statistics.median(v) for k, v in times.items()}

@@ -52,6 +52,8 @@ def test_bench_rejects_bad_arguments():
         run_perception_bench(n=1, config=_small_config())
     with pytest.raises(ValueError, match="weights"):
         run_perception_bench(n=1, weights="trained")
+    with pytest.raises(ValueError, match="n >= 1"):
+        run_perception_bench(n=0)
     with pytest.raises(ValueError, match="images"):
         bench_inputs(PerceptionConfig(), 1, seed=0, images="video")
     tiny = PerceptionConfig()
