@@ -259,7 +259,8 @@ def format_markdown(result: dict[str, Any]) -> str:
              + f"; held-out episodes {', '.join(result['held_out_episodes'])}; objects "
              f"within {result['max_range_m']:g} m. Values: mean ± {result['spread']}. Latency: median per-frame "
              f"forward (six cameras, T-frame history cached) on {result['bench_threads']} thread(s), all rows "
-             f"interleaved in one run; ratio against `{result['baseline_row']}`.", "",
+             f"interleaved in one run; " + (f"ratio against `{result['baseline_row']}`." if result["baseline_row"]
+                                          else "no baseline row, so no ratio."), "",
              "| config | seeds | mAP ↑ | NDS ↑ | mATE [m] ↓ | mAVE [m/s] ↓ | minADE [m] ↓ | minFDE [m] ↓ | latency [ms] | ratio |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in result["rows"].items():

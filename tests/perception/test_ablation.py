@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from perception.ablation import module_ablation_configs, resolve_config, run_ablation
+from perception.ablation import format_markdown, module_ablation_configs, resolve_config, run_ablation
 from perception.config import baseline_config
 
 
@@ -16,7 +16,11 @@ def test_run_ablation_tiny(small_config, synthetic_dir, tmp_path):
     assert set(res["rows"]) == {"full", "base"} and res["baseline_row"] == "base"
     assert res["rows"]["base"]["latency_ratio"] == 1.0
     md = (tmp_path / "ablation.md").read_text()
-    assert "| full |" in md
+    assert "| full |" in md and "ratio against `base`" in md
+    # Module rows alone (no baseline config among them): the table says there is no ratio.
+    alone = format_markdown({**res, "baseline_row": None,
+                             "rows": {k: {**e, "latency_ratio": None} for k, e in res["rows"].items()}})
+    assert "no baseline row, so no ratio" in alone and "None" not in alone
     # The synthetic set's one scenario as the focus: its own table, equal to the whole here.
     res_focus = run_ablation(synthetic_dir, tmp_path, rows, seeds=(0,), steps=1, threads=1, bench_frames=3,
                              progress=False, focus_scenario="synthetic")
