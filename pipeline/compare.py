@@ -75,6 +75,29 @@ def _stats(values: list[float]) -> dict:
     return {"mean": float(arr.mean()), "std": std, "ci95": 1.96 * std / np.sqrt(arr.size), "n": int(arr.size)}
 
 
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval (95 % at z = 1.96) for k events in n trials, e.g. crashed episodes.
+
+    A crash rate from a few dozen episodes is a rough number (the interval for 5 of 80 runs from
+    0.03 to 0.14); printing it beside the rate keeps a ratio of two such rates from being read as
+    precise. n = 0 gives (nan, nan)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson_interval needs 0 <= k <= n, got k={k}, n={n}")
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def _crash_counts(episodes: list[dict]) -> dict:
+    k, n = sum(bool(e["crashed"]) for e in episodes), len(episodes)
+    lo, hi = wilson_interval(k, n)
+    return {"crashed": k, "episodes": n, "rate": k / n if n else None, "wilson95": [lo, hi] if n else None}
+
+
 def comparison(folders: list[Path]) -> dict:
     stacks = []
     for folder in folders:
@@ -85,7 +108,7 @@ def comparison(folders: list[Path]) -> dict:
             sub = [e for e in episodes if e["scenario"] == sc]
             rows[sc] = {m: _stats([fn(e) for e in sub]) for m, (fn, _) in EPISODE_VALUES.items()}
         stacks.append({"folder": str(folder), "stack": summary["stack"], "scenarios": scenarios, "episodes": len(episodes),
-                       "rows": rows, "latency_ms": summary.get("latency_ms", {}), "summary_metrics": summary["metrics"]})
+                       "rows": rows, "crashes": _crash_counts(episodes), "latency_ms": summary.get("latency_ms", {}), "summary_metrics": summary["metrics"]})
     names = [s["stack"] for s in stacks]
     if len(set(names)) != len(names):
         # Same stack twice (e.g. feedback on/off): tell them apart by folder name.
@@ -110,6 +133,14 @@ def markdown(comp: dict) -> str:
         lines.append("|---|" + "---|" * len(stacks))
         for m in EPISODE_VALUES:
             lines.append(f"| {m} | " + " | ".join(_cell(s["rows"][sc][m]) if sc in s["rows"] else "–" for s in stacks) + " |")
+    lines.append("\n**crashed episodes, all scenarios (95 % Wilson interval of the rate)**\n")
+    lines.append("| stack | crashed / episodes | rate | 95 % interval |")
+    lines.append("|---|---|---|---|")
+    for s in stacks:
+        c = s["crashes"]
+        rate = "–" if c["rate"] is None else f"{c['rate']:.3f}"
+        ci = "–" if c["wilson95"] is None else f"{c['wilson95'][0]:.3f}-{c['wilson95'][1]:.3f}"
+        lines.append(f"| {s['stack']} | {c['crashed']} / {c['episodes']} | {rate} | {ci} |")
     lines.append("\n**latency per frame [ms] (median / p95)**\n")
     lines.append("| stage | " + " | ".join(s["stack"] for s in stacks) + " |")
     lines.append("|---|" + "---|" * len(stacks))

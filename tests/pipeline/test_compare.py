@@ -3,7 +3,9 @@
 import pytest
 
 from pipeline.cli import main
-from pipeline.compare import run_compare
+import math
+
+from pipeline.compare import run_compare, wilson_interval
 from pipeline.results import ResultsError
 
 
@@ -25,6 +27,11 @@ def test_compare_writes_tables_and_images(two_folders, tmp_path):
     assert "collision_rate" in md and "±" in md
     for name in ("comparison.html", "metrics_bars.png", "fcp_diamond.png", "latency_stages.png", "overlay_highway.png"):
         assert (tmp_path / "c" / name).stat().st_size > 0
+    assert "crashed episodes, all scenarios" in md
+    for s in comp["stacks"]:
+        c = s["crashes"]
+        assert c["episodes"] == 2 and c["crashed"] == round(s["rows"]["all"]["collision_rate"]["mean"] * 2)
+        assert f"| {c['crashed']} / 2 |" in md
     # Lower cruise speed shows up as lower mean speed.
     a, b = comp["stacks"]
     assert b["rows"]["all"]["mean_speed"]["mean"] < a["rows"]["all"]["mean_speed"]["mean"]
@@ -41,3 +48,18 @@ def test_bad_folders_are_named(two_folders, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "summary.json" in err and "malformed" in err
     assert not (tmp_path / "o2").exists()
+
+
+def test_wilson_interval_closed_forms():
+    # No events: the upper end is z^2 / (n + z^2); all events: the mirror image.
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and math.isclose(hi, 1.96**2 / (10 + 1.96**2), rel_tol=1e-12)
+    lo2, hi2 = wilson_interval(10, 10)
+    assert math.isclose(lo2, 1 - hi, rel_tol=1e-12) and hi2 == 1.0
+    # 5 of 80 (the scale of a closed-loop comparison): a wide interval around the rate,
+    # 0.0270-0.1381 (worked by hand from the formula).
+    lo, hi = wilson_interval(5, 80)
+    assert lo < 5 / 80 < hi and math.isclose(lo, 0.02699, abs_tol=1e-4) and math.isclose(hi, 0.13811, abs_tol=1e-4)
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+    with pytest.raises(ValueError, match="0 <= k <= n"):
+        wilson_interval(3, 2)
