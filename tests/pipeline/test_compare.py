@@ -1,10 +1,10 @@
 """compare: two tiny result folders give the tables and images; bad folders are named."""
 
+import math
+
 import pytest
 
 from pipeline.cli import main
-import math
-
 from pipeline.compare import run_compare, wilson_interval
 from pipeline.results import ResultsError
 
