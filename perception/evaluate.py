@@ -111,11 +111,17 @@ def per_scenario_metrics(frames: list[FrameDetections], episodes, max_range_m: f
             for sc, fr in sorted(groups.items())}
 
 
+def load_for_dataset(checkpoint: str | Path, data_dir: str | Path) -> tuple[FlowADModel, dict[str, Any]]:
+    """load_checkpoint, refusing a dataset recorded with another camera rig than its training data's."""
+    manifest, _ = read_manifest(data_dir)
+    return load_checkpoint(checkpoint, camera=manifest.get("camera") or {}, camera_source=f"{Path(data_dir) / 'manifest.json'}")
+
+
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, out_dir: str | Path | None = None, *,
                         threads: int = 2, **kwargs: Any) -> dict[str, Any]:
     """Load a checkpoint, evaluate, and (with out_dir) write OUT/metrics.json."""
     torch.set_num_threads(threads)
-    model, _ = load_checkpoint(checkpoint)
+    model, _ = load_for_dataset(checkpoint, data_dir)
     result = evaluate(model, data_dir, **kwargs)
     if out_dir is not None:
         out = Path(out_dir)

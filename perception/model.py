@@ -560,11 +560,34 @@ def save_checkpoint(path: str | Path, model: FlowADModel, *, extra: dict[str, An
     tmp.replace(path)
 
 
-def load_checkpoint(path: str | Path, config: PerceptionConfig | None = None) -> tuple[FlowADModel, dict[str, Any]]:
+# The camera-rig settings that change what a camera sees (not the renderer's internals such as
+# raster sizes): a model fed views of another rig gets images it has never seen, and its boxes
+# are wrong without any error.
+RIG_VIEW_KEYS = ("width_px", "height_px", "hfov_deg", "mount_height_m", "mount_forward_m", "pitch_deg")
+
+
+def check_camera(trained: dict | None, camera: dict, checkpoint: str | Path, source: str) -> None:
+    """Raise CheckpointError naming every view setting where `camera` (the rig of `source`: a
+    stack's [camera], a dataset's manifest) differs from `trained`, the rig of the checkpoint's
+    training data. Settings missing on either side, and checkpoints trained before the rig was
+    recorded (trained None), are not checked."""
+    if trained is None:
+        return
+    diffs = [f"{k} = {camera[k]!r} in {source} but {trained[k]!r} in training" for k in RIG_VIEW_KEYS
+             if k in trained and k in camera and not math.isclose(float(trained[k]), float(camera[k]))]
+    if diffs:
+        raise CheckpointError(f"checkpoint {checkpoint} was trained on another camera rig: " + "; ".join(diffs)
+                              + " (use the rig it was trained with, or retrain on data recorded with this one)")
+
+
+def load_checkpoint(path: str | Path, config: PerceptionConfig | None = None, *,
+                    camera: dict | None = None, camera_source: str = "the input") -> tuple[FlowADModel, dict[str, Any]]:
     """Build the model from the config embedded in the checkpoint and load its weights.
 
     If `config` is given and differs from the embedded one (model or flow sections), raise
-    CheckpointError naming the differing keys. Returns (model in eval mode, extra dict).
+    CheckpointError naming the differing keys. If `camera` (a rig as a dict: the stack's
+    [camera], a dataset manifest's "camera") is given, it must show what the training data's
+    rig showed (check_camera). Returns (model in eval mode, extra dict).
     """
     path = Path(path)
     if not path.is_file():
@@ -592,9 +615,12 @@ def load_checkpoint(path: str | Path, config: PerceptionConfig | None = None) ->
     if missing or unexpected or bad:
         raise CheckpointError(f"checkpoint {path} does not match the model: missing {missing[:5]}, "
                               f"unexpected {unexpected[:5]}, shape mismatch {bad[:5]}")
+    extra = blob.get("extra", {})
+    if camera is not None:
+        check_camera(extra.get("camera"), camera, path, camera_source)
     model.load_state_dict(sd)
     model.eval()
-    return model, blob.get("extra", {})
+    return model, extra
 
 
 def count_parameters(model: nn.Module) -> int:

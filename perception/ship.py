@@ -90,7 +90,7 @@ def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_comma
     if named != model.config:
         raise ShipError(f"{config_file} is not the config {run_dir / 'model.pt'} was trained with; name the right one (--config-file)")
     dest.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(dest / "model.pt", model, extra={k: extra[k] for k in ("steps", "seed", "wall_s", "command")
+    save_checkpoint(dest / "model.pt", model, extra={k: extra[k] for k in ("steps", "seed", "wall_s", "command", "camera")
                                                      if k in extra})
     small = small_set_metrics(model, small_dir)
     cfg = model.config
@@ -107,6 +107,7 @@ def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_comma
                                                "train_episodes", "val_episodes")},
         "config_file": config_file,
         "config": cfg.to_dict(),
+        "camera": extra.get("camera"),  # the rig of the training data: stacks check theirs against it
         "metrics": {"held_out": held_out, "small_set": small, "latency": latency or {}},
         "small_set": SMALL_SET,
         "tolerance": {"mAP": 0.02, "NDS": 0.02, "mATE": 0.05, "mAVE": 0.1, "minADE": 0.1, "minFDE": 0.15},

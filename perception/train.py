@@ -224,6 +224,8 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
         "train_episodes": [e.name for e in train_ds.episodes], "val_episodes": [e.name for e in val_ds.episodes],
         "parameters": count_parameters(model), "data_dir": str(data_dir),
         "extra_data": [str(d) for d in extra_data], "split_seed": tc.split_seed,
+        # The rig the images were rendered with: a stack must render the same views to use the model.
+        "camera": manifest.get("camera"),
         "command": command or " ".join(sys.argv),
     }
     save_checkpoint(out / "model.pt", model, extra=summary)

@@ -67,10 +67,10 @@ def cache_scene_features(perception_checkpoint: Path, data_dir: Path, split: str
     from perception.dataset import split_episodes
     from perception.heads import decode_boxes
     from perception.inference import FlowADPerception, fixed_partition_like
-    from perception.model import load_checkpoint
+    from perception.evaluate import load_for_dataset
 
     torch.set_num_threads(threads)
-    model, _ = load_checkpoint(perception_checkpoint)
+    model, _ = load_for_dataset(perception_checkpoint, data_dir)
     perception = FlowADPerception(model, score_threshold=0.0)
     episodes = require_expert_dataset(data_dir)
     if split != "all":

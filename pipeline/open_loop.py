@@ -47,11 +47,11 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
 
     from perception.dataset import read_manifest, split_episodes
     from perception.inference import FlowADPerception, fixed_partition_like
-    from perception.model import load_checkpoint
+    from perception.evaluate import load_for_dataset
     from pipeline.full_stack import detections_to_world
 
     torch.set_num_threads(threads)
-    model, _ = load_checkpoint(checkpoint)
+    model, _ = load_for_dataset(checkpoint, data_dir)
     perception = FlowADPerception(model, score_threshold=score_threshold, scene_features=False)
     _, episodes = read_manifest(data_dir)
     if split == "val":

@@ -252,7 +252,7 @@ def _perception(config: StackConfig, *, scene_features: bool):
     if not path.is_file():
         raise ValueError(f"perception.checkpoint: no such file {path} (train one with egoflow train, or use a shipped one)")
     torch.set_num_threads(config.perception.threads)
-    model, _ = load_checkpoint(path)
+    model, _ = load_checkpoint(path, camera=dataclasses.asdict(config.camera), camera_source="the stack's [camera]")
     return FlowADPerception(model, score_threshold=config.perception.score_threshold, scene_features=scene_features)
 
 

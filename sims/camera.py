@@ -83,7 +83,10 @@ class CameraRigConfig:
     strides 4/8/16/32); hfov_deg: horizontal field of view, a bit over 360/6 so neighbours
     overlap; mount_height_m: optical centre above the ground; mount_forward_m: optical centre
     ahead of the ego centre (all six cameras share one centre); pitch_deg: downward tilt of every
-    camera (0 = horizon through the image centre); max_range_m: vehicles farther than this (centre
+    camera (0 = horizon through the image centre; the default 12 puts the horizon near the top,
+    because nothing above it is of use -- vehicle roofs are at mount height -- and lets the image
+    show the ground from 2.7 m out instead of 4.8 m, so a car alongside is seen with its wheels on
+    the road, the cue for its distance); max_range_m: vehicles farther than this (centre
     distance) are not drawn and haze reaches its maximum there; vehicle_height_m /
     static_object_height_m: box heights (highway-env has none); raster_resolution_m: ground raster
     cell size; raster_margin_m: off-road border kept around the lanes; max_raster_cells: a raster
@@ -95,7 +98,7 @@ class CameraRigConfig:
     hfov_deg: float = 64.0
     mount_height_m: float = 1.5
     mount_forward_m: float = 0.0
-    pitch_deg: float = 0.0
+    pitch_deg: float = 12.0
     max_range_m: float = 80.0
     vehicle_height_m: float = 1.5
     static_object_height_m: float = 1.0

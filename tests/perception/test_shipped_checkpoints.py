@@ -42,6 +42,14 @@ def test_manifest_and_checkpoint_load(name):
     # Keys added to the config since the manifest was written take their defaults.
     assert json.loads(json.dumps(model.config.to_dict())) == json.loads(json.dumps(normalised_config_dict(man["config"])))
     assert man["small_set"] == SMALL_SET
+    # Trained on the rig the stacks render by default (they refuse another one).
+    from pipeline.evaluate import load_stack_config
+    from perception.model import RIG_VIEW_KEYS
+
+    _, extra = load_checkpoint(path)
+    camera = load_stack_config(None, ()).camera
+    assert extra["camera"] == man["camera"]
+    assert {k: extra["camera"][k] for k in RIG_VIEW_KEYS} == {k: getattr(camera, k) for k in RIG_VIEW_KEYS}
 
 
 @pytest.mark.parametrize("name", SHIPPED)

@@ -102,6 +102,8 @@ def test_train_resume_and_evaluate(synthetic_dir, small_config, tmp_path):
     out = tmp_path / "run"
     s1 = train(synthetic_dir, small_config, out, epochs=1, seed=0, threads=1, max_steps=2, progress=False)
     assert s1["steps"] == 2
+    # The training data's rig travels with the model: stacks check their cameras against it.
+    assert s1["camera"] == json.loads((synthetic_dir / "manifest.json").read_text())["camera"]
     for name in ("losses.csv", "losses.png", "last.pt", "model.pt", "train_summary.json"):
         assert (out / name).is_file(), name
     # As if the run had been killed after logging steps 3 and 4 but before checkpointing them:
@@ -131,6 +133,27 @@ def test_train_resume_and_evaluate(synthetic_dir, small_config, tmp_path):
     assert set(("minADE", "minFDE", "MR")) <= set(metrics["motion"])
     assert {"recall_by_range", "range_bias_by_range"} <= set(metrics["diagnostics"])
     assert res["eval"]["episodes"] == [e.name for e in open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0)[1].episodes]
+
+
+def test_a_dataset_of_another_rig_is_refused(synthetic_dir, small_config, tmp_path):
+    """Evaluating (or training a planner on) images of another camera rig than the model's
+    training data's is a clear error naming the setting, not silently wrong boxes."""
+    import shutil
+
+    from perception.evaluate import evaluate_checkpoint
+    from perception.model import FlowADModel, save_checkpoint
+
+    data = tmp_path / "data"
+    shutil.copytree(synthetic_dir, data)
+    manifest = json.loads((data / "manifest.json").read_text())
+    manifest["camera"] = dict(manifest["camera"], pitch_deg=0.0, hfov_deg=64.0)
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    ckpt = tmp_path / "model.pt"
+    save_checkpoint(ckpt, FlowADModel(small_config), extra={"camera": dict(manifest["camera"], pitch_deg=12.0)})
+    with pytest.raises(CheckpointError, match=r"another camera rig: pitch_deg = 0.0 in .*manifest.json but 12.0 in training"):
+        evaluate_checkpoint(ckpt, data, threads=1, progress=False)
+    save_checkpoint(ckpt, FlowADModel(small_config), extra={"camera": manifest["camera"]})
+    assert evaluate_checkpoint(ckpt, data, threads=1, progress=False, max_frames_per_episode=2)["eval"]["frames"] > 0
 
 
 def test_checkpoint_config_mismatch_is_a_clear_error(small_config, tmp_path):

@@ -2,6 +2,8 @@
 scripted perception standing in for the network: empty frames, duplicates, a NaN box and a
 dropped camera frame must not stop the tracker or the planner, and the record says what happened."""
 
+import dataclasses
+
 import numpy as np
 
 from perception.inference import Detections
@@ -161,3 +163,27 @@ def test_full_stack_perception_skips_scene_features():
 
         pytest.skip("no shipped perception checkpoint")
     assert build_stack("full", config).perception.scene_features is False
+
+
+def test_a_rig_other_than_the_checkpoints_is_a_clear_error():
+    """A model sees only the views it was trained on: a stack whose cameras differ from the
+    training data's rig is refused, naming each setting; a checkpoint without a record is not checked."""
+    import pytest
+
+    from perception.model import CheckpointError, check_camera
+    from pipeline.stacks import full_stack_available
+    from sims.camera import CameraRigConfig
+
+    trained = dataclasses.asdict(CameraRigConfig())
+    check_camera(trained, dataclasses.asdict(CameraRigConfig()), "model.pt", "here")
+    check_camera(None, dataclasses.asdict(CameraRigConfig(pitch_deg=0.0)), "model.pt", "here")
+    check_camera(dict(trained, raster_resolution_m=0.5), trained, "model.pt", "here")  # renderer internals
+    with pytest.raises(CheckpointError, match=r"hfov_deg = 70.0 in here but 64.0 in training; pitch_deg = 0.0 in here but 12.0"):
+        check_camera(trained, dataclasses.asdict(CameraRigConfig(pitch_deg=0.0, hfov_deg=70.0)), "model.pt", "here")
+    config = load_stack_config(None, ())
+    if not full_stack_available(config):
+        pytest.skip("no shipped perception checkpoint")
+    from pipeline.stacks import build_stack
+
+    with pytest.raises(ValueError, match=r"pitch_deg = 0.0 in the stack's \[camera\] but 12.0 in training"):
+        build_stack("full", load_stack_config(None, ("camera.pitch_deg=0",)))

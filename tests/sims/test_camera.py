@@ -48,7 +48,8 @@ def network() -> RoadNetwork:
 
 @pytest.fixture(scope="module")
 def rig(network: RoadNetwork) -> CameraRig:
-    r = CameraRig()
+    # A level rig: the hand-computed cases below put the horizon through the image centre.
+    r = CameraRig(CameraRigConfig(pitch_deg=0.0))
     r.prepare(network)
     return r
 
@@ -267,3 +268,34 @@ def test_save_views_png(rig: CameraRig, tmp_path) -> None:
         frame, tmp_path / "views.png", boxes_in_ego_frame(EGO, others, 1.5), rig.render_bev(EGO), box_ids=[1, 2, 3]
     )
     assert out.exists() and out.stat().st_size > 10_000
+
+
+def test_default_rig_is_pitched_so_a_car_alongside_shows_its_wheels(network: RoadNetwork) -> None:
+    """The default rig tilts down by pitch_deg: the optical axis meets the ground where the pitch
+    says, and a car in the next lane beside the ego is drawn down to its contact with the road in
+    the side-front camera (on a level rig its lower part is below the image)."""
+    pitched = CameraRig()
+    pitched.prepare(network)
+    level = CameraRig(CameraRigConfig(pitch_deg=0.0))
+    level.prepare(network)
+    cfg = pitched.config
+    assert cfg.pitch_deg == 12.0
+    # The optical axis of the front camera, 10 m along it: forward cos(p) 10, down sin(p) 10.
+    p = math.radians(cfg.pitch_deg)
+    along = np.array([cfg.mount_forward_m + 10 * math.cos(p), 0.0, cfg.mount_height_m - 10 * math.sin(p), 1.0])
+    np.testing.assert_allclose(pitched.extrinsics[CAM["F"]] @ along, [0, 0, 10, 1], atol=1e-9)
+    # The nearest ground point on the front camera's centre column: 2.7 m pitched, 4.8 m level.
+    half_vfov = math.atan((cfg.height_px / 2) / cfg.focal_px)
+    assert cfg.mount_height_m / math.tan(p + half_vfov) == pytest.approx(2.67, abs=0.01)
+    assert cfg.mount_height_m / math.tan(half_vfov) == pytest.approx(4.81, abs=0.01)
+    # A car in the next lane, its centre 3 m ahead and 4 m to the right (its near side 3 m out):
+    # where do its pixels end at the bottom?
+    car = place(EGO, 1, 3.0, 4.0)
+    lowest = {}
+    for name, r in (("pitched", pitched), ("level", level)):
+        ids = r.render(EGO, (car,), with_instance_ids=True).instance_ids[CAM["FR"]]
+        rows = np.nonzero((ids == 1).any(axis=1))[0]
+        assert len(rows), f"{name}: the car is not in FR"
+        lowest[name] = int(rows.max())
+    assert lowest["level"] == cfg.height_px - 1  # cut off by the image's bottom edge
+    assert lowest["pitched"] < cfg.height_px - 1  # its contact with the road is inside the image
