@@ -275,6 +275,8 @@ def write_synthetic_dataset(out_dir: str | Path, *, episodes: int = 2, frames: i
         eps.append({"name": name, "scenario": "synthetic", "seed": seed + e, "chunks": chunks, "frames": total})
     manifest = {"version": 1, "episodes": eps,
                 "camera": {"num_cameras": 6, "height": height, "width": width,
+                           # No recorder view keys (width_px, pitch_deg, ...): the rig check skips synthetic
+                           # data, which tests feed to the shipped checkpoints for plumbing only.
                            "order": ["F", "FR", "BR", "B", "BL", "FL"]}}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return out

@@ -175,7 +175,8 @@ def project_points(points_ego: torch.Tensor, intrinsics: torch.Tensor, extrinsic
 
 def make_camera_rig(num_cameras: int = 6, height: int = 64, width: int = 128, hfov_deg: float = 60.0,
                     mount_height_m: float = 1.5) -> tuple[torch.Tensor, torch.Tensor]:
-    """A default ring rig for tests and benchmarks: (intrinsics (N,3,3), extrinsics (N,4,4)).
+    """A level ring rig for tests, synthetic data and noise benchmarks (not the simulator's rig,
+    which is pitched and comes from the recorded calibration): (intrinsics (N,3,3), extrinsics (N,4,4)).
 
     Camera i yaws by 360 i / N degrees (positive to the right), optical centres at the ego origin
     raised by mount_height_m. The real rig comes from the recorded calibration.

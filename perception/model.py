@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -573,8 +574,17 @@ def check_camera(trained: dict | None, camera: dict, checkpoint: str | Path, sou
     recorded (trained None), are not checked."""
     if trained is None:
         return
-    diffs = [f"{k} = {camera[k]!r} in {source} but {trained[k]!r} in training" for k in RIG_VIEW_KEYS
-             if k in trained and k in camera and not math.isclose(float(trained[k]), float(camera[k]))]
+    diffs = []
+    for k in RIG_VIEW_KEYS:
+        if k not in trained or k not in camera:
+            continue
+        try:
+            same = math.isclose(float(trained[k]), float(camera[k]))
+        except (TypeError, ValueError):
+            raise CheckpointError(f"camera rig setting {k} is not a number: {camera[k]!r} in {source}, "
+                                  f"{trained[k]!r} in the training data of {checkpoint}") from None
+        if not same:
+            diffs.append(f"{k} = {camera[k]!r} in {source} but {trained[k]!r} in training")
     if diffs:
         raise CheckpointError(f"checkpoint {checkpoint} was trained on another camera rig: " + "; ".join(diffs)
                               + " (use the rig it was trained with, or retrain on data recorded with this one)")
@@ -617,6 +627,11 @@ def load_checkpoint(path: str | Path, config: PerceptionConfig | None = None, *,
                               f"unexpected {unexpected[:5]}, shape mismatch {bad[:5]}")
     extra = blob.get("extra", {})
     if camera is not None:
+        if extra.get("camera") is None:
+            # Trained before checkpoints recorded their rig: nothing to check against, and its
+            # training data may since have been recorded again with another rig, so say so.
+            warnings.warn(f"checkpoint {path} records no camera rig (trained before rigs were recorded): "
+                          f"the views of {camera_source} are not checked against its training images", stacklevel=2)
         check_camera(extra.get("camera"), camera, path, camera_source)
     model.load_state_dict(sd)
     model.eval()

@@ -194,6 +194,9 @@ def cached_scene_features(perception_checkpoint: Path, data_dir: Path, split: st
                           + repr(sorted(shaping.items()))).encode()).hexdigest()[:16]
     path = Path(cache_dir) / f"features_{split}_{key}.pt"
     if path.is_file():
+        from perception.evaluate import load_for_dataset
+
+        load_for_dataset(perception_checkpoint, data_dir)  # a cache hit must not skip the rig check
         return torch.load(path, weights_only=False)
     cache = cache_scene_features(perception_checkpoint, data_dir, split, **kwargs)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -152,6 +152,12 @@ def test_a_dataset_of_another_rig_is_refused(synthetic_dir, small_config, tmp_pa
     save_checkpoint(ckpt, FlowADModel(small_config), extra={"camera": dict(manifest["camera"], pitch_deg=12.0)})
     with pytest.raises(CheckpointError, match=r"another camera rig: pitch_deg = 0.0 in .*manifest.json but 12.0 in training"):
         evaluate_checkpoint(ckpt, data, threads=1, progress=False)
+    save_checkpoint(ckpt, FlowADModel(small_config), extra={"camera": dict(manifest["camera"], pitch_deg=None)})
+    with pytest.raises(CheckpointError, match="pitch_deg is not a number"):
+        evaluate_checkpoint(ckpt, data, threads=1, progress=False)
+    save_checkpoint(ckpt, FlowADModel(small_config), extra={})  # trained before rigs were recorded
+    with pytest.warns(UserWarning, match="records no camera rig"):
+        evaluate_checkpoint(ckpt, data, threads=1, progress=False, max_frames_per_episode=2)
     save_checkpoint(ckpt, FlowADModel(small_config), extra={"camera": manifest["camera"]})
     assert evaluate_checkpoint(ckpt, data, threads=1, progress=False, max_frames_per_episode=2)["eval"]["frames"] > 0
 
