@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -114,7 +115,10 @@ def per_scenario_metrics(frames: list[FrameDetections], episodes, max_range_m: f
 def load_for_dataset(checkpoint: str | Path, data_dir: str | Path) -> tuple[FlowADModel, dict[str, Any]]:
     """load_checkpoint, refusing a dataset recorded with another camera rig than its training data's."""
     manifest, _ = read_manifest(data_dir)
-    return load_checkpoint(checkpoint, camera=manifest.get("camera") or {}, camera_source=f"{Path(data_dir) / 'manifest.json'}")
+    source = f"{Path(data_dir) / 'manifest.json'}"
+    if manifest.get("camera") is None:
+        warnings.warn(f"{source} records no camera rig: its images are not checked against {checkpoint}'s training rig", stacklevel=2)
+    return load_checkpoint(checkpoint, camera=manifest.get("camera") or {}, camera_source=source)
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path, out_dir: str | Path | None = None, *,

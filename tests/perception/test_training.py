@@ -160,6 +160,9 @@ def test_a_dataset_of_another_rig_is_refused(synthetic_dir, small_config, tmp_pa
         evaluate_checkpoint(ckpt, data, threads=1, progress=False, max_frames_per_episode=2)
     save_checkpoint(ckpt, FlowADModel(small_config), extra={"camera": manifest["camera"]})
     assert evaluate_checkpoint(ckpt, data, threads=1, progress=False, max_frames_per_episode=2)["eval"]["frames"] > 0
+    (data / "manifest.json").write_text(json.dumps({k: v for k, v in manifest.items() if k != "camera"}))
+    with pytest.warns(UserWarning, match="manifest.json records no camera rig"):  # a dataset without a rig
+        evaluate_checkpoint(ckpt, data, threads=1, progress=False, max_frames_per_episode=2)
 
 
 def test_checkpoint_config_mismatch_is_a_clear_error(small_config, tmp_path):

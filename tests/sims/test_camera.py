@@ -284,10 +284,12 @@ def test_default_rig_is_pitched_so_a_car_alongside_shows_its_wheels(network: Roa
     p = math.radians(cfg.pitch_deg)
     along = np.array([cfg.mount_forward_m + 10 * math.cos(p), 0.0, cfg.mount_height_m - 10 * math.sin(p), 1.0])
     np.testing.assert_allclose(pitched.extrinsics[CAM["F"]] @ along, [0, 0, 10, 1], atol=1e-9)
-    # The nearest ground point on the front camera's centre column: 2.7 m pitched, 4.8 m level.
-    half_vfov = math.atan((cfg.height_px / 2) / cfg.focal_px)
-    assert cfg.mount_height_m / math.tan(p + half_vfov) == pytest.approx(2.67, abs=0.01)
-    assert cfg.mount_height_m / math.tan(half_vfov) == pytest.approx(4.81, abs=0.01)
+    # The nearest ground point on the front camera's centre column, from the calibration: the ray
+    # through the image's bottom edge meets the ground 2.7 m out pitched, 4.8 m level.
+    for r, want in ((pitched, 2.67), (level, 4.81)):
+        origins, dirs = pixel_to_ray(np.array([[cfg.width_px / 2, cfg.height_px]]), r.intrinsics[CAM["F"]], r.extrinsics[CAM["F"]])
+        t = -origins[0, 2] / dirs[0, 2]
+        assert math.hypot(*(origins[0, :2] + t * dirs[0, :2])) == pytest.approx(want, abs=0.01)
     # A car in the next lane, its centre 3 m ahead and 4 m to the right (its near side 3 m out):
     # where do its pixels end at the bottom?
     car = place(EGO, 1, 3.0, 4.0)
