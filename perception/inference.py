@@ -24,13 +24,21 @@ class Detections:
 
     boxes: (D, 10) [x, y, z [m], l, w, h [m], yaw [rad], vx, vy [m/s], score [0-1]];
     trajectories: (D, K, S, 2) future positions [m] at +0.1 .. +S/10 s; mode_probs: (D, K), rows
-    sum to 1; timestamp [s].
+    sum to 1; timestamp [s]; history_frames: distinct frames in the history they were decoded
+    from (1 at an episode's first frame, whose history is that frame repeated; None: not known,
+    taken as complete).
+
+    With a one-frame history nothing has moved between the frames, so the velocities (and the
+    motion modes built on them) are not measurements: on the held-out episodes the first frame's
+    cars within 40 m came out at 2.8 m/s against a true 21 m/s (median), from the second frame on
+    within 4 m/s. `velocities_measured` says whether they are.
     """
 
     boxes: np.ndarray
     trajectories: np.ndarray
     mode_probs: np.ndarray
     timestamp: float
+    history_frames: int | None = None
 
     def __post_init__(self) -> None:
         D = self.boxes.shape[0]
@@ -43,6 +51,10 @@ class Detections:
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
+
+    @property
+    def velocities_measured(self) -> bool:
+        return self.history_frames is None or self.history_frames >= 2
 
 
 @dataclass
@@ -167,7 +179,7 @@ class FlowADPerception:
             keep = keep[: self.max_detections]
         b = torch.cat([boxes[keep], scores[keep, None]], dim=-1)
         return Detections(b.numpy().astype(np.float32), traj[keep].numpy().astype(np.float32),
-                          probs[keep].numpy().astype(np.float32), ts)
+                          probs[keep].numpy().astype(np.float32), ts, history_frames=len(self.state.frames))
 
 
 def fixed_partition_history(pose: tuple[float, float, float], step_m: float, n: int) -> list[tuple[float, float, float]]:

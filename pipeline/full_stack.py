@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.types import Forecast, Obstacle
-from pipeline.stacks import PlannerAgent, StackConfig
+from pipeline.stacks import FORECAST_SOURCES, PlannerAgent, StackConfig
 from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
 from sims.runner import EpisodeInfo
 from sims.types import Observation
@@ -38,15 +38,18 @@ def ego_to_world_xy(pose, xy: np.ndarray) -> np.ndarray:
 
 
 def detections_to_world(dets, ego) -> list[Detection]:
-    """Perception output (ego frame) as tracker detections in the world frame."""
+    """Perception output (ego frame) as tracker detections in the world frame. Detections whose
+    velocities were not measured (`Detections.velocities_measured`: an episode's first frame)
+    carry velocity_known=False and no motion modes (those are built on the velocity)."""
     out = []
     if len(dets) == 0:
         return out
+    measured = dets.velocities_measured
     c, s = np.cos(ego.heading), np.sin(ego.heading)
     centres = ego_to_world_xy(ego, dets.boxes[:, :2])
-    trajs = ego_to_world_xy(ego, dets.trajectories) if dets.trajectories.size else None
+    trajs = ego_to_world_xy(ego, dets.trajectories) if dets.trajectories.size and measured else None
     for k, b in enumerate(dets.boxes):
-        vx, vy = c * b[7] - s * b[8], s * b[7] + c * b[8]
+        vx, vy = (c * b[7] - s * b[8], s * b[7] + c * b[8]) if measured else (0.0, 0.0)
         out.append(
             Detection(
                 x=float(centres[k, 0]),
@@ -59,6 +62,7 @@ def detections_to_world(dets, ego) -> list[Detection]:
                 score=float(b[9]),
                 forecasts=None if trajs is None else trajs[k],
                 forecast_probs=None if trajs is None else dets.mode_probs[k],
+                velocity_known=measured,
             )
         )
     return out
@@ -88,22 +92,36 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
 
 
 def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
-                        use_perception_forecasts: bool = True, inflation_m: tuple[float, float] = (0.0, 0.0)
+                        forecast_source: str = "perception", inflation_m: tuple[float, float] = (0.0, 0.0)
                         ) -> tuple[Obstacle, ...]:
     """Tracks as planner obstacles with their most likely motion modes (renormalised), or a
-    constant-velocity forecast for tracks without one (for every track when
-    use_perception_forecasts is False). The MPC has a fixed number of forecast slots: six modes
-    per car would leave room for a single car. inflation_m (long, lat) [m] is added to every
-    box's length and width."""
+    constant-velocity forecast for tracks without one. The MPC has a fixed number of forecast
+    slots: six modes per car would leave room for a single car. inflation_m (long, lat) [m] is
+    added to every box's length and width.
+
+    forecast_source: "perception" (the motion head's modes as detected), "tracker" (the Kalman
+    state's constant velocity for every track) or "anchored" (the motion head's modes moved to
+    the track's position, their constant-velocity part -- the detection's velocity times t --
+    replaced by the track's Kalman velocity: the head adds learned offsets to exactly that prior,
+    `perception.heads.MotionHead`). Why "anchored": the detector reads a slow car ahead at about
+    the traffic's usual speed, so its modes showed a car braking to 6 m/s driving away at
+    20 m/s while the track's velocity, estimated from positions, had fallen to 13 m/s
+    (measured, highway-dense seed 4); the MPC's follow speed comes from the forecast."""
+    if forecast_source not in FORECAST_SOURCES:
+        raise ValueError(f"forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {forecast_source!r}")
+    t = dt_s * np.arange(1, horizon_steps + 1)
     obstacles = []
     for tr in tracks:
         forecasts = []
-        if use_perception_forecasts and tr.forecasts is not None and tr.forecasts.shape[1] >= horizon_steps:
+        if forecast_source != "tracker" and tr.forecasts is not None and tr.forecasts.shape[1] >= horizon_steps:
             probs = tr.forecast_probs if tr.forecast_probs is not None else np.full(len(tr.forecasts), 1.0 / len(tr.forecasts))
             order = [k for k in np.argsort(-probs)[:max_modes] if probs[k] >= min_probability] or [int(np.argmax(probs))]
             total = float(sum(probs[k] for k in order))
             for k in order:
                 pts = tr.forecasts[k, :horizon_steps]
+                if forecast_source == "anchored" and tr.forecast_origin is not None:
+                    o = tr.forecast_origin
+                    pts = pts - (o[:2] + t[:, None] * o[2:]) + (tr.position + t[:, None] * tr.velocity)
                 d = np.diff(np.vstack([tr.position[None], pts]), axis=0)
                 headings = np.arctan2(d[:, 1], d[:, 0])
                 forecasts.append(Forecast(pts, headings, float(probs[k]) / total, dt_s))
@@ -185,7 +203,7 @@ class FullStackAgent(PlannerAgent):
         steps = int(round(run.forecast_horizon_s / obs.dt_s))
         tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
         obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability,
-                                        use_perception_forecasts=pc.forecast_source == "perception",
+                                        forecast_source=pc.forecast_source,
                                         inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m))
         latency["tracker"] = 1e3 * (time.perf_counter() - t1)
         return obstacles

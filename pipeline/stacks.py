@@ -55,7 +55,7 @@ def repo_path(path: str):
     return p if p.is_absolute() else REPO_ROOT / p
 
 
-FORECAST_SOURCES = ("perception", "tracker")
+FORECAST_SOURCES = ("perception", "tracker", "anchored")
 
 
 @dataclass(frozen=True)
@@ -71,8 +71,13 @@ class PerceptionStackConfig:
     max_forecast_modes: int = 2  # most likely motion modes per track handed to the planner
     min_mode_probability: float = 0.1
     # Where the planner's obstacle forecasts come from: "perception" (the motion head's modes,
-    # attached to their tracks) or "tracker" (constant velocity from the Kalman state).
-    forecast_source: str = "perception"
+    # attached to their tracks), "tracker" (constant velocity from the Kalman state) or
+    # "anchored" (the motion head's modes on the track's position and Kalman velocity;
+    # pipeline.full_stack.tracks_to_obstacles says why). Anchored took `full` from 9 to 5
+    # crashed episodes of 80 on seeds 0-9 (highway-dense 4 -> 1), both with the first frame's
+    # velocities untrusted (results/full_f0_s0, results/full_f0_anch_s0); seeds 10-29 were
+    # kept out of the choice (README, "Now").
+    forecast_source: str = "anchored"
     # Added to every perceived obstacle's length / width before planning [m]: room for the
     # perception's position error, which the MPC's margins (tuned on ground truth) do not have
     # (cars within 10 m are reported 2-4 m too far). With the lane prior below, 1 m each took

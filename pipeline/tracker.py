@@ -27,7 +27,8 @@ def wrap_angle(a):
 class Detection:
     """One detected object in the world frame: centre x, y [m], yaw [rad], length, width [m],
     velocity vx, vy [m/s], score in [0, 1]; forecasts (K, T, 2) world positions at +0.1..+T*0.1 s
-    with mode probabilities (K,), or None."""
+    with mode probabilities (K,), or None; velocity_known: False when vx, vy are no measurement
+    (perception's first frame of an episode, `perception.inference.Detections`)."""
 
     x: float
     y: float
@@ -39,6 +40,7 @@ class Detection:
     score: float
     forecasts: np.ndarray | None = None
     forecast_probs: np.ndarray | None = None
+    velocity_known: bool = True
 
     def is_finite(self) -> bool:
         vals = [self.x, self.y, self.yaw, self.length, self.width, self.vx, self.vy, self.score]
@@ -53,7 +55,12 @@ class Detection:
 class Track:
     """A tracked object. state (4,) = [x, y, vx, vy] world [m, m/s]; covariance (4, 4); yaw [rad];
     length, width [m]; hits: frames matched; misses: consecutive frames unmatched; forecasts from
-    the last matched detection (None: the planner gets a constant-velocity forecast)."""
+    the last matched detection (None: the planner gets a constant-velocity forecast) and
+    forecast_origin (4,): that detection's [x, y, vx, vy] world [m, m/s], where its forecasts
+    start and the velocity their constant-velocity part was built on (None with no forecasts);
+    velocity_known: False while the track was only matched to detections without a measured
+    velocity (its velocity is then a placeholder 0: the track is not confirmed, and its first
+    match with a measured velocity starts its velocity from that one, as a birth would)."""
 
     track_id: int
     state: np.ndarray
@@ -68,6 +75,8 @@ class Track:
     confirmed: bool
     forecasts: np.ndarray | None = None
     forecast_probs: np.ndarray | None = None
+    forecast_origin: np.ndarray | None = None
+    velocity_known: bool = True
 
     @property
     def position(self) -> np.ndarray:
@@ -113,11 +122,20 @@ class TrackerConfig:
     # for 1 s survives a detection gap at a camera seam, a two-frame false positive does not
     # linger in front of the planner for max_age frames.
     coast_by_hits: bool = True
+    # Second association stage [m] (0: off): detections left unmatched are matched to confirmed
+    # tracks left unmatched within this larger centre distance, before any of them starts a new
+    # track. Why: a slow car ahead that the detector reads at the traffic's usual speed is born
+    # with that velocity; its prediction runs ahead of the car faster than the 3 m gate allows,
+    # and the car was reborn twice within a second, each time with the detector's velocity again
+    # (measured, highway-dense seed 4), so the velocity the positions had taught the track was lost.
+    recover_gate_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"tracker.{name} must be > 0")
+        if not (np.isfinite(self.recover_gate_m) and self.recover_gate_m >= 0):
+            raise ValueError("tracker.recover_gate_m must be finite and >= 0")
         if self.min_hits < 1 or self.max_age < 0:
             raise ValueError("tracker.min_hits must be >= 1 and tracker.max_age >= 0")
         if not 0 <= self.score_threshold <= 1:
@@ -209,14 +227,24 @@ class Tracker:
             cost = np.where(score <= gate, score, 1e6)
             rows, cols = linear_sum_assignment(cost)
             matches = [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < 1e6]
+            if cfg.recover_gate_m > 0:
+                matches += self._recover(predicted, dets, matches, np.linalg.norm(delta, axis=-1))
         matched_tracks = {i for i, _ in matches}
         matched_dets = {j for _, j in matches}
         new_tracks: list[Track] = []
         report_matches = []
+        P0 = np.diag([cfg.position_noise_m**2, cfg.position_noise_m**2, 4.0 * cfg.velocity_noise_mps**2, 4.0 * cfg.velocity_noise_mps**2])
         for i, j in matches:
             tr, d = predicted[i], dets[j]
-            z = np.array([d.x, d.y, d.vx, d.vy]) if cfg.measure_velocity else np.array([d.x, d.y])
-            x, P = kf_update(tr.state, tr.covariance, z, R, H)
+            if cfg.measure_velocity and d.velocity_known:
+                x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y, d.vx, d.vy]), R, H)
+            else:
+                x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
+            if d.velocity_known and not tr.velocity_known:
+                # The first measured velocity: the velocity starts from it, as at a birth.
+                x = np.concatenate([x[:2], [d.vx, d.vy]])
+                P = np.block([[P[:2, :2], np.zeros((2, 2))], [np.zeros((2, 2)), P0[2:, 2:]]])
+            velocity_known = tr.velocity_known or d.velocity_known
             yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
             a = cfg.size_smoothing
             hits = tr.hits + 1
@@ -231,9 +259,11 @@ class Tracker:
                     score=d.score,
                     hits=hits,
                     misses=0,
-                    confirmed=tr.confirmed or hits >= cfg.min_hits,
+                    confirmed=tr.confirmed or (hits >= cfg.min_hits and velocity_known),
                     forecasts=d.forecasts,
                     forecast_probs=d.forecast_probs,
+                    forecast_origin=_origin(d),
+                    velocity_known=velocity_known,
                 )
             )
             report_matches.append((tr.track_id, j))
@@ -245,17 +275,16 @@ class Tracker:
                 died.append(tr.track_id)
                 continue
             # Coasting: the detection's forecast is stale, so the planner falls back to constant velocity.
-            new_tracks.append(replace(tr, misses=tr.misses + 1, forecasts=None, forecast_probs=None))
+            new_tracks.append(replace(tr, misses=tr.misses + 1, forecasts=None, forecast_probs=None, forecast_origin=None))
         born = []
         next_id = state.next_id
-        P0 = np.diag([cfg.position_noise_m**2, cfg.position_noise_m**2, 4.0 * cfg.velocity_noise_mps**2, 4.0 * cfg.velocity_noise_mps**2])
         for j, d in enumerate(dets):
             if j in matched_dets:
                 continue
             new_tracks.append(
                 Track(
                     track_id=next_id,
-                    state=np.array([d.x, d.y, d.vx, d.vy], dtype=float),
+                    state=np.array([d.x, d.y, d.vx, d.vy] if d.velocity_known else [d.x, d.y, 0.0, 0.0], dtype=float),
                     covariance=P0.copy(),
                     yaw=float(wrap_angle(d.yaw)),
                     length=d.length,
@@ -264,9 +293,11 @@ class Tracker:
                     hits=1,
                     misses=0,
                     age=0,
-                    confirmed=cfg.min_hits <= 1,
+                    confirmed=cfg.min_hits <= 1 and d.velocity_known,
                     forecasts=d.forecasts,
                     forecast_probs=d.forecast_probs,
+                    forecast_origin=_origin(d),
+                    velocity_known=d.velocity_known,
                 )
             )
             born.append(next_id)
@@ -274,10 +305,30 @@ class Tracker:
         new_state = TrackerState(tuple(sorted(new_tracks, key=lambda t: t.track_id)), next_id, state.frame + 1)
         return new_state, TrackerReport(tuple(report_matches), tuple(born), tuple(died), tuple(events))
 
+    def _recover(self, predicted: list[Track], dets: list[Detection], matches: list[tuple[int, int]],
+                 distance: np.ndarray) -> list[tuple[int, int]]:
+        """Second stage: (track, detection) pairs among the confirmed tracks and the detections
+        the first stage left unmatched, Hungarian on centre distance (distance (T, D) [m]) within
+        recover_gate_m."""
+        used_t = {i for i, _ in matches}
+        used_d = {j for _, j in matches}
+        ti = [i for i, tr in enumerate(predicted) if i not in used_t and tr.confirmed]
+        di = [j for j in range(len(dets)) if j not in used_d]
+        if not ti or not di:
+            return []
+        sub = distance[np.ix_(ti, di)]
+        cost = np.where(sub <= self.config.recover_gate_m, sub, 1e6)
+        rows, cols = linear_sum_assignment(cost)
+        return [(ti[r], di[c]) for r, c in zip(rows, cols) if cost[r, c] < 1e6]
+
     @staticmethod
     def reported(state: TrackerState) -> tuple[Track, ...]:
         """Confirmed tracks (what the planner sees)."""
         return tuple(t for t in state.tracks if t.confirmed)
+
+
+def _origin(d: Detection) -> np.ndarray | None:
+    return None if d.forecasts is None else np.array([d.x, d.y, d.vx, d.vy], dtype=float)
 
 
 def constant_velocity_forecast(track: Track, steps: int = FORECAST_STEPS, dt_s: float = 0.1) -> np.ndarray:

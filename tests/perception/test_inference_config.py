@@ -43,6 +43,9 @@ def test_step_outputs_and_history_cache(perception):
         assert det.boxes.shape == (D, 10) and det.trajectories.shape == (D, 6, 30, 2)
         assert det.mode_probs.shape == (D, 6) and np.allclose(det.mode_probs.sum(-1), 1, atol=1e-5)
         assert np.isfinite(det.boxes).all() and (np.diff(det.boxes[:, 9]) <= 0).all()
+        # The first frame's history is that frame repeated: no motion, so no measured velocity.
+        assert det.history_frames == min(i + 1, perception.config.model.num_frames)
+        assert det.velocities_measured == (i > 0)
     assert len(perception.state.frames) == perception.config.model.num_frames
     perception.reset()
     assert perception.state.frames == []

@@ -5,6 +5,7 @@ dropped camera frame must not stop the tracker or the planner, and the record sa
 import dataclasses
 
 import numpy as np
+import pytest
 
 from perception.inference import Detections
 from pipeline.evaluate import load_stack_config
@@ -93,6 +94,9 @@ def test_detection_conversion_round_trip():
     dets = Detections(np.array([[10.0, 0.0, 0.75, 5, 2, 1.5, 0.0, 3.0, 0.0, 0.8]]), np.zeros((1, 6, 30, 2)), np.full((1, 6), 1 / 6), 0.0)
     (d,) = detections_to_world(dets, Ego())
     assert np.allclose([d.x, d.y], [10.0, 15.0]) and np.allclose([d.vx, d.vy], [0.0, 3.0], atol=1e-9)
+    assert d.velocity_known and d.forecasts is not None
+    first = detections_to_world(dataclasses.replace(dets, history_frames=1), Ego())[0]  # an episode's first frame
+    assert not first.velocity_known and (first.vx, first.vy) == (0.0, 0.0) and first.forecasts is None
     state, _ = Tracker().step(TrackerState(), [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
     state, _ = Tracker().step(state, [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
     obstacles = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2)
@@ -102,13 +106,44 @@ def test_detection_conversion_round_trip():
     assert len(seen.forecasts) == 2 and abs(sum(f.probability for f in seen.forecasts) - 1) < 1e-9
     assert len(plain.forecasts) == 1  # no detection forecast: constant velocity
     # forecast_source = "tracker": every track gets the Kalman state's constant-velocity forecast.
-    cv = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2, use_perception_forecasts=False)
+    cv = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2, forecast_source="tracker")
     seen_cv = next(o for o in cv if abs(o.x - 10.0) < 1.0)
     assert len(seen_cv.forecasts) == 1 and seen_cv.forecasts[0].probability == 1.0
     wide = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, inflation_m=(2.0, 1.0))
     assert [(o.length - b.length, o.width - b.width) for o, b in zip(wide, obstacles)] == [(2.0, 1.0)] * 2
     step = np.diff(seen_cv.forecasts[0].positions, axis=0)
     assert np.allclose(step, step[0]) and np.allclose(step[0], np.array([seen_cv.vx, seen_cv.vy]) * 0.1)
+
+
+def test_anchored_forecasts_keep_the_modes_shape_on_the_tracks_position_and_velocity():
+    """A car doing 6 m/s that the detector reads at 20 m/s (the measured bias on slow cars
+    ahead): the motion head's modes (its constant-velocity prior at the detection's velocity plus
+    a learned offset) are moved onto the track, whose velocity comes from the positions."""
+    t = 0.1 * np.arange(1, 31)
+    offsets = np.stack([np.zeros((30, 2)), np.stack([np.zeros(30), 0.1 * t], 1)])  # straight, drifting right
+    tracker, state = Tracker(), TrackerState()
+    for k in range(12):
+        x = 6.0 * 0.1 * k
+        fc = np.array([x, 0.0]) + t[:, None] * np.array([20.0, 0.0]) + offsets
+        det = Detection(x, 0.0, 0.0, 5.0, 2.0, 20.0, 0.0, 0.9, fc, np.array([0.6, 0.4]))
+        state, _ = tracker.step(state, [det], 0.1)
+    (track,) = Tracker.reported(state)
+    np.testing.assert_allclose(track.forecast_origin, [6.0 * 1.1, 0.0, 20.0, 0.0])
+    assert track.velocity[0] < 12.0  # positions, not the detector's 20 m/s
+    (raw,) = tracks_to_obstacles([track], 30, 0.1, forecast_source="perception")
+    (anchored,) = tracks_to_obstacles([track], 30, 0.1, forecast_source="anchored")
+    for k, (r, a) in enumerate(zip(raw.forecasts, anchored.forecasts)):
+        assert r.probability == a.probability
+        np.testing.assert_allclose(r.positions[-1, 0] - track.forecast_origin[0], 60.0, atol=1e-9)
+        expected = track.position + t[:, None] * track.velocity + offsets[k]
+        np.testing.assert_allclose(a.positions, expected, atol=1e-9)
+    # A coasting track has no forecasts, and every source gives it the same constant-velocity one.
+    (coasting,) = Tracker.reported(tracker.step(state, [], 0.1)[0])
+    assert coasting.forecasts is None and coasting.forecast_origin is None
+    (a,), (c,) = tracks_to_obstacles([coasting], 30, 0.1, forecast_source="anchored"), tracks_to_obstacles([coasting], 30, 0.1, forecast_source="tracker")
+    np.testing.assert_allclose(a.forecasts[0].positions, c.forecasts[0].positions)
+    with pytest.raises(ValueError, match="forecast_source"):
+        tracks_to_obstacles([track], 30, 0.1, forecast_source="oracle")
 
 
 def test_lane_snap_moves_detections_onto_the_closest_lane_centre():
@@ -133,12 +168,14 @@ def test_lane_snap_moves_detections_onto_the_closest_lane_centre():
 
 
 def test_full_stack_with_lane_snap_plans_around_lane_centred_cars():
-    # The scripted car 30 m ahead, reported 1.3 m right of the ego: the map prior puts it on the
-    # centre line of the lane it is reported in (highway-env's straight lanes: y = 0, 4, 8, 12 m).
+    # The scripted car 30 m ahead, reported 1.3 m right of the ego at the ego's speed (it keeps
+    # its place in the ego frame, so one track follows it): the map prior puts it on the centre
+    # line of the lane it is reported in (highway-env's straight lanes: y = 0, 4, 8, 12 m).
     class OffCentre(ScriptedPerception):
         def step(self, *args):
             dets = super().step(*args)
             dets.boxes[:, 1] = 1.3
+            dets.boxes[:, 7] = 25.0
             return dets
 
     def lane_offsets(overrides):

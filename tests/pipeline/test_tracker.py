@@ -1,5 +1,7 @@
 """Tracker: stable ids, birth/death, heading wrap-around and faults."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -98,3 +100,43 @@ def test_velocity_from_positions_when_detection_velocity_is_not_measured():
     (b,) = Tracker.reported(from_positions)
     assert abs(b.velocity[0] - 10.0) < 1.0 and abs(b.velocity[1]) < 0.5
     assert abs(a.velocity[0] - 10.0) > abs(b.velocity[0] - 10.0) + 1.0
+
+
+def test_recovery_stage_keeps_a_slow_car_whose_birth_velocity_was_wrong():
+    """The detector reads a car doing 6 m/s at 20 m/s and misses it for two frames: the coasting
+    track runs ahead of the car by 1.4 m per frame, beyond the 3 m gate. Without the second stage
+    the car is reborn (a new id, the detector's 20 m/s again); with it the track keeps its id and
+    the velocity its positions taught it."""
+    frames = [[] if k in (3, 4) else [_det(6.0 * 0.1 * k, 0.0, vx=20.0)] for k in range(8)]
+    _, plain, reports = _run(frames)
+    assert reports[5].born == (2,)
+    (reborn,) = [t for t in Tracker.reported(plain) if t.track_id == 2]
+    assert reborn.velocity[0] > 12.0  # two frames after its birth at 20 m/s
+    _, kept, reports = _run(frames, TrackerConfig(recover_gate_m=5.0))
+    assert all(not rep.born for rep in reports[1:])
+    (track,) = Tracker.reported(kept)
+    assert track.track_id == 1 and abs(track.velocity[0] - 6.0) < 4.0
+    # Only confirmed tracks are recovered: a track seen once is not, and the far detection is born.
+    once = [[_det(0.0, 0.0)], [_det(4.5, 0.0)]]
+    _, state, reports = _run(once, TrackerConfig(recover_gate_m=5.0))
+    assert reports[1].born == (2,)
+    with pytest.raises(ValueError, match="recover_gate_m"):
+        TrackerConfig(recover_gate_m=float("nan"))
+
+
+def test_a_first_frame_velocity_is_not_trusted():
+    """Perception's first frame of an episode reads cars doing 20 m/s as nearly standing
+    (measured: 2.8 against 21 m/s, median). A track born from such a detection is not reported
+    until a detection with a measured velocity matches it, and its velocity starts from that
+    one; trusted, the frame-0 reading left the reported car at a third of its speed."""
+    first = Detection(0.0, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
+    second = _det(2.0, 0.0, vx=20.0)
+    tracker = Tracker()
+    state, _ = tracker.step(TrackerState(), [first], 0.1)
+    assert Tracker.reported(state) == () and not state.tracks[0].velocity_known
+    state, _ = tracker.step(state, [second], 0.1)
+    (track,) = Tracker.reported(state)
+    assert track.velocity_known and track.velocity[0] == pytest.approx(20.0)
+    trusted = dataclasses.replace(first, vx=2.8, velocity_known=True)
+    state, _ = tracker.step(tracker.step(TrackerState(), [trusted], 0.1)[0], [second], 0.1)
+    assert Tracker.reported(state)[0].velocity[0] < 10.0
