@@ -92,7 +92,7 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
 
 
 def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
-                        forecast_source: str = "perception", inflation_m: tuple[float, float] = (0.0, 0.0)
+                        forecast_source: str = "anchored", inflation_m: tuple[float, float] = (0.0, 0.0)
                         ) -> tuple[Obstacle, ...]:
     """Tracks as planner obstacles with their most likely motion modes (renormalised), or a
     constant-velocity forecast for tracks without one. The MPC has a fixed number of forecast

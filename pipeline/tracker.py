@@ -17,6 +17,7 @@ from filterpy.kalman import update as kf_update
 from scipy.optimize import linear_sum_assignment
 
 FORECAST_STEPS = 30
+UNKNOWN_VELOCITY_STD_MPS = 30.0  # [m/s] prior of a track born without a measured velocity
 
 
 def wrap_angle(a):
@@ -95,7 +96,8 @@ class TrackerConfig:
     was matched); score_threshold: detections below
     are ignored; duplicate_radius_m: detections closer than this to a higher-scored one are
     duplicates; measure_velocity: the detections' velocities are measurements too (False: after
-    a track's birth, which starts from the detection's velocity with a wide prior, the filter
+    a track's birth, which starts from the detection's velocity with a wide prior -- or, for a
+    detection without a measured velocity, restarts at the first one that has it -- the filter
     updates velocity from the positions alone); noises are standard deviations."""
 
     gate_m: float = 3.0
@@ -241,9 +243,10 @@ class Tracker:
             else:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             if d.velocity_known and not tr.velocity_known:
-                # The first measured velocity: the velocity starts from it, as at a birth.
-                x = np.concatenate([x[:2], [d.vx, d.vy]])
-                P = np.block([[P[:2, :2], np.zeros((2, 2))], [np.zeros((2, 2)), P0[2:, 2:]]])
+                # The first measured velocity: the state restarts from this detection, as at a
+                # birth. (Keeping the filtered position left it lagging the car by its first
+                # frame's motion -- 1 m at 25 m/s -- and the velocity then overshot by 11 %.)
+                x, P = np.array([d.x, d.y, d.vx, d.vy], dtype=float), P0.copy()
             velocity_known = tr.velocity_known or d.velocity_known
             yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
             a = cfg.size_smoothing
@@ -278,6 +281,10 @@ class Tracker:
             new_tracks.append(replace(tr, misses=tr.misses + 1, forecasts=None, forecast_probs=None, forecast_origin=None))
         born = []
         next_id = state.next_id
+        # A birth without a measured velocity: velocity 0 with an uninformative variance, so the
+        # prediction's uncertainty (a Mahalanobis gate) covers any car's first step.
+        P0_unknown = P0.copy()
+        P0_unknown[2, 2] = P0_unknown[3, 3] = UNKNOWN_VELOCITY_STD_MPS**2
         for j, d in enumerate(dets):
             if j in matched_dets:
                 continue
@@ -285,7 +292,7 @@ class Tracker:
                 Track(
                     track_id=next_id,
                     state=np.array([d.x, d.y, d.vx, d.vy] if d.velocity_known else [d.x, d.y, 0.0, 0.0], dtype=float),
-                    covariance=P0.copy(),
+                    covariance=P0.copy() if d.velocity_known else P0_unknown,
                     yaw=float(wrap_angle(d.yaw)),
                     length=d.length,
                     width=d.width,

@@ -137,6 +137,22 @@ def test_a_first_frame_velocity_is_not_trusted():
     state, _ = tracker.step(state, [second], 0.1)
     (track,) = Tracker.reported(state)
     assert track.velocity_known and track.velocity[0] == pytest.approx(20.0)
+    np.testing.assert_allclose(track.position, [2.0, 0.0])  # restarted there, not lagging behind
+    # A car at a steady 20 m/s stays at 20 m/s, as if it had been born from the second detection.
+    for k in range(2, 12):
+        state, _ = tracker.step(state, [_det(2.0 * k, 0.0, vx=20.0)], 0.1)
+    assert Tracker.reported(state)[0].velocity[0] == pytest.approx(20.0, abs=0.05)
+    # Mahalanobis gating: the first step of a fast car is within the unknown velocity's gate.
+    gated = Tracker(TrackerConfig(use_mahalanobis=True))
+    fast = [Detection(0.0, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False), _det(3.5, 0.0, vx=35.0)]
+    state, _ = gated.step(TrackerState(), fast[:1], 0.1)
+    state, report = gated.step(state, fast[1:], 0.1)
+    assert report.born == () and Tracker.reported(state)[0].velocity[0] == pytest.approx(35.0)
+    # With velocity measurements on, an unmeasured detection still updates the position only.
+    measuring = Tracker(TrackerConfig(measure_velocity=True))
+    state, _ = measuring.step(TrackerState(), [second], 0.1)
+    state, _ = measuring.step(state, [dataclasses.replace(first, x=4.0)], 0.1)
+    assert Tracker.reported(state)[0].velocity[0] > 15.0  # its 0 m/s placeholder was not measured
     trusted = dataclasses.replace(first, vx=2.8, velocity_known=True)
     state, _ = tracker.step(tracker.step(TrackerState(), [trusted], 0.1)[0], [second], 0.1)
     assert Tracker.reported(state)[0].velocity[0] < 10.0
