@@ -60,8 +60,8 @@ class Track:
     forecast_origin (4,): that detection's [x, y, vx, vy] world [m, m/s], where its forecasts
     start and the velocity their constant-velocity part was built on (None with no forecasts);
     velocity_known: False while the track was only matched to detections without a measured
-    velocity (its velocity is then a placeholder 0: the track is not confirmed, and its first
-    match with a measured velocity starts its velocity from that one, as a birth would)."""
+    velocity (its velocity is then a placeholder 0: the track is not confirmed, and at its first
+    match with a measured velocity its state restarts from that detection, as at a birth)."""
 
     track_id: int
     state: np.ndarray
@@ -238,15 +238,15 @@ class Tracker:
         P0 = np.diag([cfg.position_noise_m**2, cfg.position_noise_m**2, 4.0 * cfg.velocity_noise_mps**2, 4.0 * cfg.velocity_noise_mps**2])
         for i, j in matches:
             tr, d = predicted[i], dets[j]
-            if cfg.measure_velocity and d.velocity_known:
+            if d.velocity_known and not tr.velocity_known:
+                # The first measured velocity: the state restarts from this detection, as at a
+                # birth. (Filtering the position instead left it lagging the car by its first
+                # frame's motion -- 1 m at 25 m/s -- and the velocity then overshot by 11 %.)
+                x, P = np.array([d.x, d.y, d.vx, d.vy], dtype=float), P0.copy()
+            elif cfg.measure_velocity and d.velocity_known:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y, d.vx, d.vy]), R, H)
             else:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
-            if d.velocity_known and not tr.velocity_known:
-                # The first measured velocity: the state restarts from this detection, as at a
-                # birth. (Keeping the filtered position left it lagging the car by its first
-                # frame's motion -- 1 m at 25 m/s -- and the velocity then overshot by 11 %.)
-                x, P = np.array([d.x, d.y, d.vx, d.vy], dtype=float), P0.copy()
             velocity_known = tr.velocity_known or d.velocity_known
             yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
             a = cfg.size_smoothing
