@@ -39,14 +39,58 @@ def constant_velocity_obstacle(v: VehicleState, horizon_s: float, dt_s: float) -
     return Obstacle(v.vehicle_id, v.x, v.y, v.heading, v.length, v.width, v.vx, v.vy, (forecast,))
 
 
+LANE_FORECAST_MIN_SPEED_MPS = 0.5  # slower (and static) objects keep the constant-velocity forecast
+
+
+def lane_following_obstacle(v: VehicleState, road: RoadMap, horizon_s: float, dt_s: float) -> Obstacle:
+    """Ground-truth box with one forecast at constant velocity in its lane's Frenet frame
+    (probability 1): arc length and lateral offset each change at today's rate (speed x cos /
+    sin of the heading relative to the lane), along the lane and on into the straightest next
+    lane (`RoadMap.next_lane`). On a straight lane this is the constant-velocity forecast; on a
+    curve it follows the curve. Uses the car's current state and the map only.
+
+    Why: a roundabout car's straight-line forecast leaves the ring within a second, so the MPC
+    saw the car coming round the ring only once it was beside the entry, and swerved off the
+    road instead of yielding (`mpc-gt`: 7 of 10 roundabout episodes of seeds 0-9 ended off the
+    road, measured)."""
+    if v.lane_index is None or v.speed < LANE_FORECAST_MIN_SPEED_MPS or not road.has_lane(v.lane_index):
+        return constant_velocity_obstacle(v, horizon_s, dt_s)
+    n = int(round(horizon_s / dt_s))
+    index = v.lane_index
+    lane = road.lane(index)
+    s0, d0 = lane.local_coordinates(np.array([v.x, v.y]))
+    rel = float((v.heading - lane.heading_at(s0) + np.pi) % (2 * np.pi) - np.pi)
+    s_dot, d_dot = v.speed * np.cos(rel), v.speed * np.sin(rel)
+    if s_dot <= 0.0:
+        return constant_velocity_obstacle(v, horizon_s, dt_s)  # against its lane: no lane to follow
+    positions, headings = np.empty((n, 2)), np.empty(n)
+    offset = 0.0  # arc length of the current lane's start from s0's lane start
+    for k in range(n):
+        t = dt_s * (k + 1)
+        s = s0 + s_dot * t - offset
+        while s > lane.length:
+            nxt = road.next_lane(index)
+            if nxt is None or not road.has_lane(nxt):
+                break  # the map ends: the lane's own extrapolation (straight on) carries on
+            offset += lane.length
+            s -= lane.length
+            index, lane = nxt, road.lane(nxt)
+        positions[k] = lane.position(s, d0 + d_dot * t)
+        headings[k] = lane.heading_at(s) + rel
+    forecast = Forecast(positions, headings, 1.0, dt_s)
+    return Obstacle(v.vehicle_id, v.x, v.y, v.heading, v.length, v.width, v.vx, v.vy, (forecast,))
+
+
 def ground_truth_obstacles(obs: Observation, range_m: float, horizon_s: float) -> tuple[Obstacle, ...]:
-    """Privileged: every vehicle and static object within range_m, constant-velocity forecasts."""
+    """Privileged: every vehicle and static object within range_m, with lane-following
+    forecasts (`lane_following_obstacle`; constant velocity off the map and for static objects)."""
     if obs.others is None:
         raise ValueError("ground-truth obstacles requested by a non-privileged agent")
-    everything = tuple(obs.others) + tuple(obs.static_objects or ())
     ego_xy = obs.ego.position
-    near = [v for v in everything if np.hypot(v.x - ego_xy[0], v.y - ego_xy[1]) <= range_m]
-    return tuple(constant_velocity_obstacle(v, horizon_s, obs.dt_s) for v in near)
+    near = lambda group: [v for v in group if np.hypot(v.x - ego_xy[0], v.y - ego_xy[1]) <= range_m]
+    moving = tuple(lane_following_obstacle(v, obs.road, horizon_s, obs.dt_s) if obs.road is not None
+                   else constant_velocity_obstacle(v, horizon_s, obs.dt_s) for v in near(obs.others))
+    return moving + tuple(constant_velocity_obstacle(v, horizon_s, obs.dt_s) for v in near(obs.static_objects or ()))
 
 
 def _on_route_lane(road: RoadMap, route, current, ego: VehicleState):

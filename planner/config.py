@@ -51,7 +51,9 @@ class MpcLimits:
 
     accel_min_mps2 / accel_max_mps2 [m/s^2] within +-5 (highway-env); steer_max_rad [rad]
     <= pi/4; jerk_max_mps3 [m/s^3] bounds |da/dt|; steer_rate_max_radps [rad/s] bounds
-    |d delta/dt|; speed_max_mps [m/s] (speed >= 0 always).
+    |d delta/dt|; speed_max_mps [m/s] (speed >= 0 always); lateral_accel_max_mps2 [m/s^2]
+    caps the steering per stage at the nominal speed (see planner.mpc._steer_limits): ~0.8 g,
+    what a dry road gives a tyre, so no plan asks for a turn a real car could not make.
     """
 
     accel_min_mps2: float = -SIM_ACCEL_LIMIT_MPS2
@@ -60,6 +62,7 @@ class MpcLimits:
     jerk_max_mps3: float = 10.0
     steer_rate_max_radps: float = 0.5
     speed_max_mps: float = 40.0
+    lateral_accel_max_mps2: float = 8.0
 
     def __post_init__(self) -> None:
         p = ""  # from_dict prefixes the section path
@@ -69,7 +72,7 @@ class MpcLimits:
                f"must be in (0, {SIM_ACCEL_LIMIT_MPS2}]; got {self.accel_max_mps2!r}")
         _check(_finite(self.steer_max_rad) and 0 < self.steer_max_rad <= SIM_STEER_LIMIT_RAD + 1e-12, p + "steer_max_rad",
                f"must be in (0, pi/4]; got {self.steer_max_rad!r}")
-        _positive(self, "jerk_max_mps3", "steer_rate_max_radps", "speed_max_mps", prefix=p)
+        _positive(self, "jerk_max_mps3", "steer_rate_max_radps", "speed_max_mps", "lateral_accel_max_mps2", prefix=p)
 
 
 @dataclass(frozen=True)

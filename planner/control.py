@@ -18,16 +18,19 @@ WHEELBASE_M = 5.0  # highway-env: LENGTH, centre of gravity at mid-length
 @dataclass(frozen=True)
 class ControllerConfig:
     """lookahead = max(min_lookahead_m, lookahead_time_s * speed); speed_gain [1/s];
-    limits as the simulator's ranges [m/s^2], [rad]."""
+    limits as the simulator's ranges [m/s^2], [rad]; lateral_accel_max_mps2 [m/s^2]: the
+    steering command is capped so that its steady turn at the current speed stays within it
+    (the MPC plans within the same limit; see `steering_limit_for_lateral_accel`)."""
 
     min_lookahead_m: float = 6.0
     lookahead_time_s: float = 0.9
     speed_gain: float = 1.5
     accel_max_mps2: float = 5.0
     steer_max_rad: float = float(np.pi / 4)
+    lateral_accel_max_mps2: float = 8.0
 
     def __post_init__(self) -> None:
-        for name in ("min_lookahead_m", "lookahead_time_s", "speed_gain", "accel_max_mps2", "steer_max_rad"):
+        for name in ("min_lookahead_m", "lookahead_time_s", "speed_gain", "accel_max_mps2", "steer_max_rad", "lateral_accel_max_mps2"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"controller.{name} must be > 0")
 
@@ -39,6 +42,18 @@ def steering_for_curvature(curvature):
     A float for a float, an array for an array."""
     s = np.clip(np.asarray(curvature, dtype=float) * WHEELBASE_M / 2.0, -0.99, 0.99)
     steer = np.arctan(2.0 * np.tan(np.arcsin(s)))
+    return float(steer) if steer.ndim == 0 else steer
+
+
+def steering_limit_for_lateral_accel(speed, lateral_accel_max: float, wheelbase: float = WHEELBASE_M,
+                                     steer_max: float = float(np.pi / 4)):
+    """Largest |front-wheel angle| [rad] whose steady turn at `speed` [m/s] has lateral
+    acceleration v * yaw rate = v^2 sin(beta) / (L/2) <= lateral_accel_max [m/s^2], capped at
+    steer_max (highway-env's model, as in `steering_for_curvature`). At standstill: steer_max.
+    A float for a float, an array for an array."""
+    v2 = np.maximum(np.asarray(speed, dtype=float), 0.0) ** 2
+    sin_beta = np.clip(lateral_accel_max * 0.5 * wheelbase / np.maximum(v2, 1e-9), 0.0, 0.999)
+    steer = np.minimum(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))), steer_max)
     return float(steer) if steer.ndim == 0 else steer
 
 
@@ -112,5 +127,12 @@ class TrajectoryController:
             a_ff = float(trajectory.acceleration[0])
             accel = a_ff + cfg.speed_gain * (v_ref - ego.speed)
         accel = float(np.clip(accel, -cfg.accel_max_mps2, cfg.accel_max_mps2))
-        steer = float(np.clip(steer, -cfg.steer_max_rad, cfg.steer_max_rad))
-        return accel, steer
+        return accel, self.limit_steering(steer, ego.speed)
+
+    def limit_steering(self, steer: float, speed: float) -> float:
+        """steer [rad] clipped to the simulator's range and to the lateral-acceleration limit
+        at speed [m/s]. Why: pure pursuit toward a path point off to the side commands the
+        simulator's full 0.79 rad at 20 m/s (~40 m/s^2) and the ego spins (measured)."""
+        cfg = self.config
+        cap = steering_limit_for_lateral_accel(speed, cfg.lateral_accel_max_mps2, WHEELBASE_M, cfg.steer_max_rad)
+        return float(np.clip(steer, -cap, cap))

@@ -48,6 +48,7 @@ import osqp
 import scipy.sparse as sp
 
 from planner.config import MpcConfig
+from planner.control import steering_limit_for_lateral_accel
 from planner.costs import ACC, PSI, STEER, V, SymbolicProblem, get_cost_term
 from planner.numeric import Evaluator, compile_function
 from planner.types import (
@@ -131,7 +132,7 @@ class _ParamLayout:
         n, m = self.n, self.m
         return {
             "u_prev": 2, "ref_xy": 2 * (n + 1), "ref_heading": n + 1, "v_target": n + 1, "v_nominal": n + 1,
-            "edge_right": n, "edge_left": n, "obs_xy": 2 * n * m, "obs_heading": n * m, "obs_axes": 2 * m,
+            "steer_limit": n, "edge_right": n, "edge_left": n, "obs_xy": 2 * n * m, "obs_heading": n * m, "obs_axes": 2 * m,
             "slot_weight": m, "weights": self.n_terms,
         }
 
@@ -268,7 +269,8 @@ class MpcNlp:
         a_idx = self.iu + NU * np.arange(n) + ACC
         d_idx = self.iu + NU * np.arange(n) + STEER
         lbx[a_idx], ubx[a_idx] = lim.accel_min_mps2, lim.accel_max_mps2
-        lbx[d_idx], ubx[d_idx] = -lim.steer_max_rad, lim.steer_max_rad
+        lbx[d_idx], ubx[d_idx] = -lim.steer_max_rad, lim.steer_max_rad  # per problem: `bounds`
+        self._steer_idx = d_idx
         lbx[self.iso:] = 0.0
         self._lbx_const, self._ubx_const = lbx, ubx
 
@@ -355,10 +357,11 @@ class MpcNlp:
                 return False
         return True
 
-    def _clipped_rollout(self, command, x0: ca.SX, u_prev: ca.SX) -> tuple[list, list]:
+    def _clipped_rollout(self, command, x0: ca.SX, u_prev: ca.SX, steer_limit: ca.SX) -> tuple[list, list]:
         """Symbolic rollout of `project`'s clipping (rate limits, boxes, the braking envelope,
         speed in [0, v_max]) and exact model from x0. command(k, x, y, psi, v) -> the wanted
-        (acceleration, steering) at stage k. Returns the state and input lists (flat)."""
+        (acceleration, steering) at stage k; steer_limit (N,) [rad]: the steering box per stage.
+        Returns the state and input lists (flat)."""
         cfg, lim = self.config, self.config.limits
         dt, half_l = cfg.dt_s, 0.5 * cfg.wheelbase_m
         vmax = lim.speed_max_mps
@@ -371,7 +374,7 @@ class MpcNlp:
             a_env = -0.9 * ca.sqrt(2.0 * lim.jerk_max_mps3 * ca.fmax(v, 0.0))
             a = ca.fmin(ca.fmin(ca.fmax(ca.fmax(ca.fmax(a_cmd, a_prev - da), lim.accel_min_mps2), a_env), a_prev + da),
                         lim.accel_max_mps2)
-            d = ca.fmin(ca.fmin(ca.fmax(ca.fmax(d_cmd, d_prev - dd), -lim.steer_max_rad), d_prev + dd), lim.steer_max_rad)
+            d = ca.fmin(ca.fmin(ca.fmax(ca.fmax(d_cmd, d_prev - dd), -steer_limit[k]), d_prev + dd), steer_limit[k])
             a = ca.fmin(ca.fmax(a, -v / dt), (vmax - v) / dt)
             U += [a, d]
             a_prev, d_prev = a, d
@@ -392,7 +395,7 @@ class MpcNlp:
         x0 = ca.SX.sym("x0", NX)
         P = ca.SX.sym("p", self.param_layout.size)
         sl = self.param_slices
-        X, U = self._clipped_rollout(lambda k, *_: (Us[NU * k + ACC], Us[NU * k + STEER]), x0, P[sl["u_prev"]])
+        X, U = self._clipped_rollout(lambda k, *_: (Us[NU * k + ACC], Us[NU * k + STEER]), x0, P[sl["u_prev"]], P[sl["steer_limit"]])
         w0 = ca.vertcat(*X, *U, ca.SX.zeros(self.nw - self.iso))
         g = g_fun(w0, P)
         s_obs = ca.fmax(0.0, 1.0 - g[self.ig_obs: self.ig_edge])
@@ -423,7 +426,7 @@ class MpcNlp:
             d = Ur[NU * k + STEER] - (psi - pr) - ca.atan(0.5 * e / (ca.fmax(v, 0.0) + 1.0))
             return a, d
 
-        _, U = self._clipped_rollout(command, x0, P[self.param_slices["u_prev"]])
+        _, U = self._clipped_rollout(command, x0, P[self.param_slices["u_prev"]], P[self.param_slices["steer_limit"]])
         return ca.Function("mpc_track", [Ur, Xr, x0, P], [ca.vertcat(*U)])
 
     # -- parameters ---------------------------------------------------------------------------
@@ -443,6 +446,8 @@ class MpcNlp:
             lbg[rows.ravel()] = -np.inf
         lbx, ubx = self._lbx_const.copy(), self._ubx_const.copy()
         lbx[:NX] = ubx[:NX] = data.x0
+        steer_limit = data.p[sl["steer_limit"]]
+        lbx[self._steer_idx], ubx[self._steer_idx] = -steer_limit, steer_limit
         return lbg, ubg, lbx, ubx
 
     def violation(self, w: np.ndarray, data: ProblemData, bounds=None) -> float:
@@ -498,6 +503,7 @@ class MpcNlp:
         vmax = lim.speed_max_mps
         da, dd = lim.jerk_max_mps3 * dt, lim.steer_rate_max_radps * dt
         a_prev, d_prev = float(data.u_prev[0]), float(data.u_prev[1])
+        steer_limit = data.p[self.param_slices["steer_limit"]].tolist()
         for k in range(self.n):
             # Rate limits first, then the boxes (the boxes win where they conflict, as the
             # box always holds u_prev, both can hold together), then speed in [0, v_max].
@@ -505,7 +511,7 @@ class MpcNlp:
             # (a >= -sqrt(2 j v)), else `v >= 0` below would force a jump in a.
             a_env = -0.9 * math.sqrt(2.0 * lim.jerk_max_mps3 * max(v, 0.0))
             a = min(max(acc[k], a_prev - da, lim.accel_min_mps2, a_env), a_prev + da, lim.accel_max_mps2)
-            d = min(max(steer[k], d_prev - dd, -lim.steer_max_rad), d_prev + dd, lim.steer_max_rad)
+            d = min(max(steer[k], d_prev - dd, -steer_limit[k]), d_prev + dd, steer_limit[k])
             a = min(max(a, -v / dt), (vmax - v) / dt)
             acc[k], steer[k] = a, d
             a_prev, d_prev = a, d
@@ -544,12 +550,13 @@ class MpcNlp:
         x, y, psi, v = (float(c) for c in data.x0)
         a_prev, d_prev = float(data.u_prev[0]), float(data.u_prev[1])
         da, dd = lim.jerk_max_mps3 * dt, lim.steer_rate_max_radps * dt
+        steer_limit = data.p[sl["steer_limit"]]
         U = np.empty((self.n, NU))
         for k in range(self.n):
             c, s_ = math.cos(th[k]), math.sin(th[k])
             e = -s_ * (x - ref[k, 0]) + c * (y - ref[k, 1])  # + = right of the lane
             d_des = -(psi - th[k]) - math.atan(0.5 * e / (v + 1.0))  # steer back toward the lane
-            d = min(max(d_des, d_prev - dd, -lim.steer_max_rad), d_prev + dd, lim.steer_max_rad)
+            d = min(max(d_des, d_prev - dd, -steer_limit[k]), d_prev + dd, steer_limit[k])
             a_des = 0.5 * (v_tgt[k] - v)
             a = min(max(a_des, a_prev - da, lim.accel_min_mps2, -v / dt), a_prev + da, lim.accel_max_mps2)
             U[k] = (a, d)
@@ -667,16 +674,50 @@ def _curve_speed_profile(reference: LanePath, s0: float) -> tuple[np.ndarray, np
 
 
 VIRTUAL_STOP_ID = -1  # obstacle id of the virtual standing car at a yield point
-YIELD_LOOKAHEAD_S = 5.0  # [s] constant-velocity look-ahead for crossing conflicts
+YIELD_LOOKAHEAD_S = 5.0  # [s] look-ahead for crossing conflicts (forecasts, continued at their final velocity)
 YIELD_BUFFER_S = 2.0  # [s] the ego passes a conflict point this long before or after a car
 YIELD_DECEL_MPS2 = 1.5  # [m/s^2] the speed target lets the ego stop before the conflict at this
 YIELD_COMMIT_DECEL_MPS2 = 4.0  # [m/s^2] yield while a stop at this is still possible, else go on
 
 
+YIELD_MIN_MODE_PROBABILITY = 0.25  # forecast modes this likely (and always the first) are checked for conflicts
+
+
+def _yield_paths(obstacles, t: np.ndarray):
+    """(obstacle, positions (T, 2), headings (T,)) at times t [s] for every moving obstacle and
+    each of its forecast modes that is likely enough: the forecast, linear between its samples
+    and continued at its final velocity past its end; constant velocity without a usable one.
+
+    Why the forecasts: a roundabout car's constant-velocity line leaves the ring within a
+    second, so the conflict with a car coming round was found only once it was beside the
+    entry (measured: `mpc-gt` left the road in 7 of 10 roundabout episodes)."""
+    for ob in obstacles:
+        if ob.speed < 0.5:
+            continue
+        start = np.array([ob.x, ob.y])
+        modes = [fc for j, fc in enumerate(ob.forecasts)
+                 if (j == 0 or fc.probability >= YIELD_MIN_MODE_PROBABILITY)
+                 and np.all(np.isfinite(fc.positions)) and np.all(np.isfinite(fc.headings))]
+        if not modes:
+            pos = start + t[:, None] * np.array([ob.vx, ob.vy])
+            yield ob, pos, np.full(t.shape, ob.heading)
+            continue
+        for fc in modes:
+            times = fc.dt_s * np.arange(fc.positions.shape[0] + 1)
+            pts = np.vstack([start[None, :], fc.positions])
+            heads = np.concatenate([[ob.heading], fc.headings])
+            pos = np.stack([np.interp(t, times, pts[:, 0]), np.interp(t, times, pts[:, 1])], axis=-1)
+            past = t > times[-1]
+            if past.any():
+                v_end = (pts[-1] - pts[-2]) / fc.dt_s
+                pos[past] = pts[-1] + (t[past] - times[-1])[:, None] * v_end
+            yield ob, pos, np.interp(t, times, np.unwrap(heads))
+
+
 def _yield_speed(inp: PlanningInput, reference: LanePath, s0: float, v0: float) -> tuple[float, float | None]:
     """(speed target [m/s], arc length [m] of the conflict point or None): the target stops
     the ego before the point where a crossing car's path
-    (constant velocity, YIELD_LOOKAHEAD_S) meets the reference path, when both would be there
+    (its forecasts, continued to YIELD_LOOKAHEAD_S: `_yield_paths`) meets the reference path, when both would be there
     within YIELD_BUFFER_S of each other; inf when there is no such conflict, or when the ego
     can no longer stop before it at YIELD_COMMIT_DECEL_MPS2 (it then goes on: braking in the
     junction is worse, measured). Cars driving along the reference are `_follow_speed`'s.
@@ -688,17 +729,14 @@ def _yield_speed(inp: PlanningInput, reference: LanePath, s0: float, v0: float) 
     ref_xy, ref_h = reference.sample(s_pts)
     t = np.arange(0.0, YIELD_LOOKAHEAD_S + 1e-9, 0.25)
     best, best_s = float("inf"), None
-    for ob in inp.obstacles:
-        if ob.speed < 0.5:
-            continue
-        pos = np.stack([ob.x + ob.vx * t, ob.y + ob.vy * t], axis=-1)  # (T, 2)
+    for ob, pos, head in _yield_paths(inp.obstacles, t):
         d = np.hypot(pos[:, None, 0] - ref_xy[None, :, 0], pos[:, None, 1] - ref_xy[None, :, 1])  # (T, S)
         reach = 0.5 * (ob.width + ego.width) + 0.5
         hit = np.argwhere(d < reach)
         if hit.size == 0:
             continue
         ti, si = hit[0]
-        dh = abs((ob.heading - ref_h[si] + np.pi) % (2 * np.pi) - np.pi)
+        dh = abs((head[ti] - ref_h[si] + np.pi) % (2 * np.pi) - np.pi)
         if dh < 0.5:
             continue  # along the lane: a leader (or a follower), not crossing traffic
         s_c = s_pts[si] - s0  # [m] ahead of the ego
@@ -716,6 +754,30 @@ def _yield_speed(inp: PlanningInput, reference: LanePath, s0: float, v0: float) 
         if v_stop < best:
             best, best_s = v_stop, s0 + s_c
     return best, best_s
+
+
+def _steer_limits(v_box: np.ndarray, steer_prev: float, cfg: MpcConfig) -> np.ndarray:
+    """Steering box per stage (N,) [rad]: the steering whose steady turn at speed v_box (N,)
+    [m/s] has |lateral acceleration| = limits.lateral_accel_max_mps2 (capped at steer_max_rad).
+
+    Why: highway-env's kinematic model turns at any speed, so without it an evasive plan at
+    13 m/s steered 0.5 rad (~18 m/s^2) and the ego ended up circling across the highway
+    (measured, `full` on highway-dense seed 10); no tyre gives more than ~1 g. A speed fixed
+    before the solve (not the plan's own) keeps the box a parameter of the QP; a plan slower
+    than v_box only turns with less lateral acceleration. The box is relaxed where the last steering and the rate
+    limit could not get inside it in time (so the QP stays feasible from u_prev) and where it
+    shrinks faster than the rate limit between stages (so `project`'s clipping, which lets
+    the box win over the rate limit, never breaks a rate constraint)."""
+    lim = cfg.limits
+    box = steering_limit_for_lateral_accel(v_box, lim.lateral_accel_max_mps2, cfg.wheelbase_m, lim.steer_max_rad)
+    dd = lim.steer_rate_max_radps * cfg.dt_s
+    out = np.empty_like(box)
+    reach = abs(steer_prev)
+    for k, b in enumerate(box.tolist()):
+        reach = max(reach - dd, 0.0)
+        out[k] = min(max(b, reach), lim.steer_max_rad)
+        reach = out[k]
+    return out
 
 
 def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> ProblemData:
@@ -855,6 +917,10 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     p[sl["ref_heading"]] = ref_heading
     p[sl["v_target"]] = v_tgt
     p[sl["v_nominal"]] = v_nom
+    # The box's speed: as fast as the plan could be at stage k (an evasive plan accelerates
+    # past the nominal speed, measured: 14 -> 22 m/s in 3 s, so boxes at v_nom gave 11 m/s^2).
+    v_box = np.minimum(v0 + lim.accel_max_mps2 * dt * np.arange(n), np.maximum(v_nom[:-1], float(np.max(v_tgt))))
+    p[sl["steer_limit"]] = _steer_limits(v_box, float(u_prev[1]), cfg)
     p[sl["edge_right"]] = edge_right
     p[sl["edge_left"]] = edge_left
     p[sl["obs_xy"]] = centre_xy.ravel()  # keep-out centres (headway-shifted); slot_xy: the boxes
@@ -1022,11 +1088,15 @@ class MpcPlanner:
         if outcome.ok and not self._needs_escape(outcome.w, data):
             return outcome
         best, spent = outcome, outcome.solve_time_ms
+        # An escape may not leave the road further than the plan it replaces does: swerving
+        # off the road away from a crossing car instead of braking ended 5-7 of 10 roundabout
+        # episodes off the road, `mpc-gt` and `full` alike (measured).
+        edge_allowed = max(self._edge_excess(outcome.w), self.ESCAPE_EDGE_TOLERANCE_M) if outcome.ok else float("inf")
         for off in (-data.lane_width_m, data.lane_width_m):
             w0 = nlp.project(nlp.tracking_guess(data, off), data)
             cand = self._solve(data, w0, None)
             spent += cand.solve_time_ms
-            if cand.ok and (not best.ok or cand.objective < best.objective):
+            if cand.ok and (not best.ok or cand.objective < best.objective) and self._edge_excess(cand.w) <= edge_allowed:
                 best = cand
         if best is outcome:
             return dataclasses.replace(outcome, solve_time_ms=spent)
@@ -1042,6 +1112,12 @@ class MpcPlanner:
     # headway, passing) matched IPOPT; 0.02 / 0.05 add an escape in ~10% of frames. SQP only.
     SADDLE_SLACK = 0.02
     SADDLE_LATERAL = 0.05
+
+    ESCAPE_EDGE_TOLERANCE_M = 0.3  # [m] beyond the road edge (with its margin) an escape plan may go
+
+    def _edge_excess(self, w: np.ndarray) -> float:
+        """The plan's largest road-edge slack [m]: how far it goes beyond an edge (with margin)."""
+        return float(np.max(w[self.nlp.ise:], initial=0.0))
 
     def _needs_escape(self, w: np.ndarray, data: ProblemData) -> bool:
         nlp = self.nlp

@@ -294,3 +294,117 @@ def test_car_dead_ahead_on_the_centreline_is_not_a_saddle_trap(sqp_planner, ipop
     assert "escape guess used" in rs.stats.reason
     js, ji = sum(rs.stats.cost_terms.values()), sum(ri.stats.cost_terms.values())
     assert js <= 1.01 * ji, (js, ji)
+
+
+# -- lateral-acceleration limit ----------------------------------------------------------------
+
+
+def _steady_lateral_accel(speed, steer, wheelbase=5.0):
+    """highway-env's steady turn: v * yaw rate = v^2 sin(beta) / (L/2)."""
+    beta = np.arctan(0.5 * np.tan(np.asarray(steer)))
+    return np.asarray(speed) ** 2 * np.sin(beta) / (0.5 * wheelbase)
+
+
+def test_steering_limit_for_lateral_accel_by_hand():
+    from planner.control import steering_limit_for_lateral_accel
+
+    # 25 m/s, 8 m/s^2, L = 5: sin(beta) = 8 * 2.5 / 625 = 0.032; delta = atan(2 tan(asin 0.032)) = atan(0.0640328) = 0.0639455.
+    assert steering_limit_for_lateral_accel(25.0, 8.0) == pytest.approx(0.0639455, abs=1e-6)
+    assert _steady_lateral_accel(25.0, steering_limit_for_lateral_accel(25.0, 8.0)) == pytest.approx(8.0, rel=1e-9)
+    # Slow enough that the simulator's range binds first (sin(beta) would be 0.8 at 5 m/s), and standstill.
+    assert steering_limit_for_lateral_accel(5.0, 8.0) == pytest.approx(np.pi / 4)
+    assert steering_limit_for_lateral_accel(0.0, 8.0) == pytest.approx(np.pi / 4)
+    np.testing.assert_allclose(steering_limit_for_lateral_accel(np.array([25.0, 0.0]), 8.0), [0.0639455, np.pi / 4], atol=1e-6)
+
+
+def _evasive_input():
+    # 14 m/s toward a car standing 16 m ahead in the ego's lane, asked to change left: braking
+    # alone leaves no room, so the plan swerves.
+    ego = EgoState(0.0, 4.0, 0.0, 14.0)
+    return _inp(ego, [constant_velocity_obstacle(3, 16.0, 4.0, 0.0)], CommandKind.CHANGE_LEFT)
+
+
+def test_plans_keep_the_lateral_acceleration_limit():
+    from planner.control import steering_limit_for_lateral_accel
+
+    limited = MpcPlanner(make_config(time_budget_ms=1e4))
+    cfg = limited.config
+    res = limited.plan(_evasive_input())
+    assert res.status is PlanStatus.OK, res.stats.reason
+    tr = res.trajectory
+    # The boxes hold the plan's steering, and the plan (which accelerates past the car) turns
+    # within the limit at its own speeds.
+    box = limited.last_problem.p[limited.nlp.param_slices["steer_limit"]]
+    assert np.all(box <= steering_limit_for_lateral_accel(tr.speed[:-1], cfg.limits.lateral_accel_max_mps2, cfg.wheelbase_m) + 1e-9)
+    assert np.all(np.abs(tr.steering[:-1]) <= box + 1e-6)
+    assert np.max(np.abs(_steady_lateral_accel(tr.speed[:-1], tr.steering[:-1]))) <= cfg.limits.lateral_accel_max_mps2 + 1e-3
+
+    # The same input without the limit (1 km/s^2): the swerve asks for far more, so the check above can fail.
+    loose = MpcPlanner(make_config(dataclasses.replace(cfg, limits=dataclasses.replace(cfg.limits, lateral_accel_max_mps2=1000.0)),
+                                   time_budget_ms=1e4))
+    res_loose = loose.plan(_evasive_input())
+    assert res_loose.status is PlanStatus.OK, res_loose.stats.reason
+    assert np.max(np.abs(_steady_lateral_accel(res_loose.trajectory.speed[:-1], res_loose.trajectory.steering[:-1]))) > 12.0
+
+
+def test_a_last_steering_beyond_the_lateral_limit_eases_off_at_the_rate_limit(sqp_planner):
+    """25 m/s with 0.2 rad still applied (the limit there is 0.064 rad): the box gives way to
+    what the rate limit can reach, so the QP stays feasible, and the steering comes back inside."""
+    lim = sqp_planner.config.limits
+    sqp_planner.reset()
+    res = sqp_planner.plan(_inp(EgoState(0.0, 4.0, 0.0, 25.0, steering=0.2)))
+    assert res.status is PlanStatus.OK, res.stats.reason
+    steer = res.trajectory.steering
+    dd = lim.steer_rate_max_radps * sqp_planner.config.dt_s
+    assert np.all(np.abs(np.diff(np.concatenate([[0.2], steer[:-1]]))) <= dd + 1e-3)
+    assert np.all(np.abs(steer[4:-1]) <= 0.0639455 + 1e-6)
+    assert res.stats.max_violation <= 1e-3
+
+
+def test_controller_caps_steering_to_the_lateral_limit():
+    from planner.control import ControllerConfig, TrajectoryController
+    from planner.types import Trajectory
+
+    t = 0.1 * np.arange(31)
+    # A plan that cuts sharply to the side: pure pursuit alone would ask for ~0.5 rad.
+    x, y = 20.0 * t, np.minimum(8.0, 20.0 * t * 0.5)
+    plan = Trajectory(t, x, y, np.full(31, 0.46), np.full(31, 20.0), np.zeros(31), np.zeros(31))
+    ego = EgoState(0.0, 0.0, 0.0, 20.0)
+    _, steer = TrajectoryController().control(ego, plan)
+    assert abs(_steady_lateral_accel(20.0, steer)) == pytest.approx(8.0, rel=1e-6)
+    _, steer_loose = TrajectoryController(ControllerConfig(lateral_accel_max_mps2=1000.0)).control(ego, plan)
+    assert abs(steer_loose) > 2 * abs(steer)
+
+
+# -- crossing conflicts from forecasts -------------------------------------------------------------
+
+
+def _turning_car(with_forecast: bool):
+    """A car 30 m ahead and 14 m to the left, driving parallel to the ego at 7 m/s, whose forecast
+    turns a quarter circle (radius 10 m) across the ego's lane (y = 4) at x = 40 m after ~2.5 s.
+    Its constant-velocity line stays at y = -10: only the forecast crosses the ego's path."""
+    from planner.types import Forecast, Obstacle
+
+    t = 0.1 * np.arange(1, 31)
+    theta = np.minimum(0.7 * t, np.pi / 2)
+    t_turn = (np.pi / 2) / 0.7
+    xy = np.stack([30.0 + 10.0 * np.sin(theta), -10.0 * np.cos(theta) + 7.0 * np.maximum(t - t_turn, 0.0)], axis=-1)
+    heads = theta
+    forecasts = (Forecast(xy, heads, 1.0, 0.1),) if with_forecast else ()
+    return Obstacle(5, 30.0, -10.0, 0.0, 5.0, 2.0, 7.0, 0.0, forecasts)
+
+
+def test_crossing_conflicts_follow_the_forecast_not_a_straight_line(sqp_planner):
+    from planner.mpc import _yield_speed
+
+    ego = EgoState(0.0, 4.0, 0.0, 10.0)
+    turning = _inp(ego, [_turning_car(True)])
+    straight = _inp(ego, [_turning_car(False)])
+    v_turn, s_turn = _yield_speed(turning, turning.reference, *turning.reference.project(np.array([0.0, 4.0]))[:1], 10.0)
+    v_line, s_line = _yield_speed(straight, straight.reference, *straight.reference.project(np.array([0.0, 4.0]))[:1], 10.0)
+    assert np.isfinite(v_turn) and s_turn is not None
+    assert s_turn - turning.reference.project(np.array([0.0, 4.0]))[0] == pytest.approx(40.0, abs=1.5)
+    assert v_line == float("inf") and s_line is None
+    sqp_planner.reset()
+    sqp_planner.plan(turning)
+    assert "yielding to crossing traffic" in sqp_planner.last_problem.notes

@@ -1,0 +1,53 @@
+"""Ground-truth obstacles: lane-following forecasts (pipeline.convert)."""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.road.lane import CircularLane
+from highway_env.road.road import RoadNetwork
+
+from pipeline.convert import constant_velocity_obstacle, lane_following_obstacle
+from sims.roads import RoadMap
+from sims.types import VehicleState
+
+
+def _ring(radius: float = 20.0) -> RoadMap:
+    """A one-lane ring of four quarter arcs a -> b -> c -> d -> a around the origin."""
+    net = RoadNetwork()
+    nodes = ["a", "b", "c", "d"]
+    for k in range(4):
+        net.add_lane(nodes[k], nodes[(k + 1) % 4], CircularLane([0.0, 0.0], radius, k * np.pi / 2, (k + 1) * np.pi / 2, clockwise=True))
+    return RoadMap(net)
+
+
+def _car(x, y, heading, speed, lane_index):
+    return VehicleState(7, x, y, heading, speed, speed * np.cos(heading), speed * np.sin(heading), 5.0, 2.0, lane_index, True, False)
+
+
+def test_a_ring_cars_forecast_follows_the_ring_into_the_next_segment():
+    road = _ring()
+    # On the first arc at phase 0.5 rad, tangent heading, 15 m/s: 45 m in 3 s crosses into the next arc.
+    phase = 0.5
+    car = _car(20.0 * np.cos(phase), 20.0 * np.sin(phase), phase + np.pi / 2, 15.0, ("a", "b", 0))
+    fc = lane_following_obstacle(car, road, 3.0, 0.1).forecasts[0]
+    np.testing.assert_allclose(np.hypot(*fc.positions.T), 20.0, atol=1e-6)
+    phases = np.unwrap(np.arctan2(fc.positions[:, 1], fc.positions[:, 0]))
+    np.testing.assert_allclose(phases, phase + 15.0 * 0.1 * np.arange(1, 31) / 20.0, atol=1e-6)
+    np.testing.assert_allclose(np.unwrap(fc.headings), phases + np.pi / 2, atol=1e-6)
+    assert phases[-1] > np.pi / 2  # it went on into the second arc
+    # The straight line leaves the ring: 3 s out it is ~ 15 m off it.
+    cv = constant_velocity_obstacle(car, 3.0, 0.1).forecasts[0]
+    assert np.hypot(*cv.positions[-1]) - 20.0 > 10.0
+
+
+def test_on_a_straight_lane_the_forecast_is_constant_velocity():
+    road = RoadMap(RoadNetwork.straight_road_network(lanes=3, length=1000.0))
+    drifting = _car(100.0, 4.3, 0.05, 20.0, ("0", "1", 1))  # a little off-centre, drifting right
+    lf = lane_following_obstacle(drifting, road, 3.0, 0.1).forecasts[0]
+    cv = constant_velocity_obstacle(drifting, 3.0, 0.1).forecasts[0]
+    np.testing.assert_allclose(lf.positions, cv.positions, atol=1e-9)
+    np.testing.assert_allclose(lf.headings, cv.headings, atol=1e-12)
+    # Off the map, standing still, or driving against its lane: constant velocity.
+    for car in (_car(100.0, 4.0, 0.0, 20.0, None), _car(100.0, 4.0, 0.0, 0.0, ("0", "1", 1)), _car(100.0, 4.0, np.pi, 20.0, ("0", "1", 1))):
+        np.testing.assert_allclose(lane_following_obstacle(car, road, 3.0, 0.1).forecasts[0].positions,
+                                   constant_velocity_obstacle(car, 3.0, 0.1).forecasts[0].positions, atol=1e-9)
