@@ -1088,9 +1088,11 @@ class MpcPlanner:
         if outcome.ok and not self._needs_escape(outcome.w, data):
             return outcome
         best, spent = outcome, outcome.solve_time_ms
-        # An escape may not leave the road further than the plan it replaces does: swerving
-        # off the road away from a crossing car instead of braking ended 5-7 of 10 roundabout
-        # episodes off the road, `mpc-gt` and `full` alike (measured).
+        # An escape may not leave the road further than the plan it replaces does (edge slack
+        # beyond ESCAPE_EDGE_TOLERANCE_M): in a roundabout replay (`mpc-gt`, seed 1) the escape
+        # plans ran 6-8 m right of the entry lane, past its edge, away from a car coming round
+        # the ring, where braking was the answer. (On its own this changed no roundabout
+        # outcome of seeds 0-9; yielding on the forecasts did, see `_yield_paths`.)
         edge_allowed = max(self._edge_excess(outcome.w), self.ESCAPE_EDGE_TOLERANCE_M) if outcome.ok else float("inf")
         for off in (-data.lane_width_m, data.lane_width_m):
             w0 = nlp.project(nlp.tracking_guess(data, off), data)
