@@ -408,3 +408,20 @@ def test_crossing_conflicts_follow_the_forecast_not_a_straight_line(sqp_planner)
     sqp_planner.reset()
     sqp_planner.plan(turning)
     assert "yielding to crossing traffic" in sqp_planner.last_problem.notes
+
+
+def test_an_escape_plan_may_not_leave_the_road_further_than_the_plan_it_replaces():
+    """One lane (edges +-2 m, the ego 2 m wide), a car standing 25 m ahead: the escape guesses
+    one lane width to either side are off the road. With the rule the plan stays within the
+    road; with the tolerance lifted the escape plan is taken and leaves it."""
+    lanes = straight_lanes(1)
+    inp = lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (constant_velocity_obstacle(3, 25.0, 0.0, 0.0),), lanes, CommandKind.KEEP_LANE)
+    ruled = MpcPlanner(make_config(time_budget_ms=1e4))
+    res = ruled.plan(inp)
+    assert res.status is PlanStatus.OK and "escape guess used" not in res.stats.reason
+    assert np.max(np.abs(res.trajectory.y)) <= 1.0
+    free = MpcPlanner(make_config(time_budget_ms=1e4))
+    free.ESCAPE_EDGE_TOLERANCE_M = float("inf")
+    res_free = free.plan(inp)
+    assert "escape guess used" in res_free.stats.reason
+    assert np.max(np.abs(res_free.trajectory.y)) > 1.0 + ruled.ESCAPE_EDGE_TOLERANCE_M / 2
