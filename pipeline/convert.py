@@ -56,29 +56,39 @@ def lane_following_obstacle(v: VehicleState, road: RoadMap, horizon_s: float, dt
     if v.lane_index is None or v.speed < LANE_FORECAST_MIN_SPEED_MPS or not road.has_lane(v.lane_index):
         return constant_velocity_obstacle(v, horizon_s, dt_s)
     n = int(round(horizon_s / dt_s))
-    index = v.lane_index
-    lane = road.lane(index)
+    lane = road.lane(v.lane_index)
     s0, d0 = lane.local_coordinates(np.array([v.x, v.y]))
     rel = float((v.heading - lane.heading_at(s0) + np.pi) % (2 * np.pi) - np.pi)
     s_dot, d_dot = v.speed * np.cos(rel), v.speed * np.sin(rel)
     if s_dot <= 0.0:
         return constant_velocity_obstacle(v, horizon_s, dt_s)  # against its lane: no lane to follow
-    positions, headings = np.empty((n, 2)), np.empty(n)
-    offset = 0.0  # arc length of the current lane's start from s0's lane start
-    for k in range(n):
-        t = dt_s * (k + 1)
-        s = s0 + s_dot * t - offset
-        while s > lane.length:
-            nxt = road.next_lane(index)
-            if nxt is None or not road.has_lane(nxt):
-                break  # the map ends: the lane's own extrapolation (straight on) carries on
-            offset += lane.length
-            s -= lane.length
-            index, lane = nxt, road.lane(nxt)
-        positions[k] = lane.position(s, d0 + d_dot * t)
-        headings[k] = lane.heading_at(s) + rel
-    forecast = Forecast(positions, headings, 1.0, dt_s)
+    t = dt_s * np.arange(1, n + 1)
+    positions, lane_headings = along_lanes(road, v.lane_index, s0 + s_dot * t, d0 + d_dot * t)
+    forecast = Forecast(positions, lane_headings + rel, 1.0, dt_s)
     return Obstacle(v.vehicle_id, v.x, v.y, v.heading, v.length, v.width, v.vx, v.vy, (forecast,))
+
+
+def along_lanes(road: RoadMap, lane_index, s: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (M, 2) [m] and lane headings (M,) [rad] of lane-frame points (arc length
+    s (M,) [m] from the start of lane_index, lateral offset d (M,) [m]), with s running on past
+    the lane's end into the straightest next lanes (`RoadMap.next_lane`); where the map ends
+    (or before the lane's start) the lane's own extrapolation carries on."""
+    lane = road.lane(lane_index)
+    chain = [(0.0, lane)]  # (arc length of the lane's start, lane)
+    index = lane_index
+    s_max = float(np.max(s, initial=0.0))
+    while chain[-1][0] + chain[-1][1].length < s_max:
+        nxt = road.next_lane(index)
+        if nxt is None or not road.has_lane(nxt):
+            break
+        chain.append((chain[-1][0] + chain[-1][1].length, road.lane(nxt)))
+        index = nxt
+    positions, headings = np.empty((len(s), 2)), np.empty(len(s))
+    for k, (sk, dk) in enumerate(zip(np.asarray(s, dtype=float).tolist(), np.asarray(d, dtype=float).tolist())):
+        start, ln = next(((a, ln) for a, ln in reversed(chain) if sk >= a), chain[0])
+        positions[k] = ln.position(sk - start, dk)
+        headings[k] = ln.heading_at(sk - start)
+    return positions, headings
 
 
 def ground_truth_obstacles(obs: Observation, range_m: float, horizon_s: float) -> tuple[Obstacle, ...]:
