@@ -213,7 +213,7 @@ class PlannerAgent:
         if self.steer_from_plan and np.isfinite(traj.steering[0]):
             # The planner's rollout already tracks its lane path with the exact vehicle model:
             # its first steering is the command (pure pursuit on the plan would cut corners).
-            steer = self.controller.limit_steering(float(traj.steering[0]), pin.ego.speed)
+            steer = self.controller.limit_steering(float(traj.steering[0]), pin.ego.speed, pin.ego.steering, traj.dt_s)
         self._last_control = (accel, steer)
         events = tuple(upstream_events) + smooth_events + (() if pin.command_feasible else ("command_infeasible",))
         if result.status != PlanStatus.OK:

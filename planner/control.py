@@ -28,9 +28,14 @@ class ControllerConfig:
     accel_max_mps2: float = 5.0
     steer_max_rad: float = float(np.pi / 4)
     lateral_accel_max_mps2: float = 8.0
+    # [rad/s] how fast the command may move from the steering applied last frame (inf: no
+    # limit, the default). Off by default: measured on `full`, highway-dense seeds 0-9 only
+    # (README, "Now").
+    steer_rate_max_radps: float = float("inf")
 
     def __post_init__(self) -> None:
-        for name in ("min_lookahead_m", "lookahead_time_s", "speed_gain", "accel_max_mps2", "steer_max_rad", "lateral_accel_max_mps2"):
+        for name in ("min_lookahead_m", "lookahead_time_s", "speed_gain", "accel_max_mps2", "steer_max_rad", "lateral_accel_max_mps2",
+                     "steer_rate_max_radps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"controller.{name} must be > 0")
 
@@ -127,12 +132,18 @@ class TrajectoryController:
             a_ff = float(trajectory.acceleration[0])
             accel = a_ff + cfg.speed_gain * (v_ref - ego.speed)
         accel = float(np.clip(accel, -cfg.accel_max_mps2, cfg.accel_max_mps2))
-        return accel, self.limit_steering(steer, ego.speed)
+        return accel, self.limit_steering(steer, ego.speed, ego.steering, dt)
 
-    def limit_steering(self, steer: float, speed: float) -> float:
-        """steer [rad] clipped to the simulator's range and to the lateral-acceleration limit
-        at speed [m/s]. Why: pure pursuit toward a path point off to the side commands the
-        simulator's full 0.79 rad at 20 m/s (~40 m/s^2) and the ego spins (measured)."""
+    def limit_steering(self, steer: float, speed: float, previous: float | None = None, dt_s: float = 0.1) -> float:
+        """steer [rad] clipped to the simulator's range, to the lateral-acceleration limit at
+        speed [m/s] and, given the steering applied last frame (previous [rad], dt_s [s] ago),
+        to steer_rate_max_radps. Why the lateral cap: pure pursuit toward a path point off to
+        the side commands the simulator's full 0.79 rad at 20 m/s (~40 m/s^2) and the ego
+        spins (measured). Why the rate limit: at 7 m/s pure pursuit went 0.01 -> 0.69 rad in
+        0.3 s on a plan whose own steering moved 0.03 rad per frame (highway-dense seed 9)."""
         cfg = self.config
         cap = steering_limit_for_lateral_accel(speed, cfg.lateral_accel_max_mps2, WHEELBASE_M, cfg.steer_max_rad)
+        if previous is not None and np.isfinite(cfg.steer_rate_max_radps) and np.isfinite(previous):
+            step = cfg.steer_rate_max_radps * dt_s
+            steer = float(np.clip(steer, previous - step, previous + step))
         return float(np.clip(steer, -cap, cap))

@@ -106,6 +106,19 @@ def heading_alignment(p: SymbolicProblem) -> ca.SX:
     return p.dt * _sumsq(p.heading_error[1:])
 
 
+HEADING_EXCESS_RAD = 0.6  # [rad] heading error to the reference that heading_excess leaves free
+
+
+def heading_excess(p: SymbolicProblem) -> ca.SX:
+    """Squared heading error beyond HEADING_EXCESS_RAD [rad^2 s], k = 1..N (convex: a squared
+    hinge). Why: an evasive plan in dense traffic turned the ego up to 1.7 rad off the road at
+    9 m/s (measured, `full` on highway-dense seed 4), and the ego then spun across the lanes;
+    heading_alignment's plain square is too weak there to outweigh a keep-out, and a stronger
+    one would stiffen every lane change."""
+    e = ca.fmax(ca.fabs(p.heading_error[1:]) - HEADING_EXCESS_RAD, 0.0)
+    return p.dt * _sumsq(e)
+
+
 def speed_tracking(p: SymbolicProblem) -> ca.SX:
     """Squared error to min(speed limit, cruise speed) [(m/s)^2 s], k = 1..N."""
     return p.dt * _sumsq(p.x[1:, V] - p.v_target[1:])
@@ -176,6 +189,7 @@ CostTerm = Callable[[SymbolicProblem], ca.SX]
 COST_TERMS: dict[str, CostTerm] = {
     "lane_tracking": lane_tracking,
     "heading_alignment": heading_alignment,
+    "heading_excess": heading_excess,
     "speed_tracking": speed_tracking,
     "progress": progress,
     "comfort_accel": comfort_accel,

@@ -64,3 +64,44 @@ def test_shipped_configs_load(name):
 def test_missing_file_named():
     with pytest.raises(ValueError, match="nope.toml"):
         MpcConfig.from_toml(CONFIGS / "nope.toml")
+
+
+def test_heading_excess_is_zero_within_its_band_and_quadratic_beyond():
+    import casadi as ca
+    import numpy as np
+
+    from planner.costs import HEADING_EXCESS_RAD, SymbolicProblem, heading_excess
+
+    def cost(headings, ref=0.0):
+        n = len(headings) - 1
+        x = np.zeros((n + 1, 4))
+        x[:, 2] = headings
+        z = lambda a: ca.SX(np.atleast_2d(a))
+        p = SymbolicProblem(x=z(x), u=z(np.zeros((n, 2))), s_obs=z(np.zeros((n, 1))), s_edge=z(np.zeros((n, 1))),
+                            u_prev=z(np.zeros((2, 1))), ref_xy=z(np.zeros((n + 1, 2))), ref_heading=z(np.full((n + 1, 1), ref)),
+                            v_target=z(np.zeros((n + 1, 1))), v_nominal=z(np.zeros((n + 1, 1))), slot_weight=z(np.zeros((1, 1))),
+                            dt=0.1, wheelbase=5.0)
+        return float(ca.evalf(heading_excess(p)))
+
+    assert cost([0.0, 0.5, -0.5, HEADING_EXCESS_RAD]) == 0.0
+    # k = 0 is the current state, not the plan's: it costs nothing.
+    assert cost([1.5, 0.0, 0.0, 0.0]) == 0.0
+    assert cost([0.0, 1.0, -1.0, 1.6]) == pytest.approx(0.1 * ((1.0 - HEADING_EXCESS_RAD) ** 2 * 2 + (1.6 - HEADING_EXCESS_RAD) ** 2))
+    assert cost([3.0, 3.0, 3.0], ref=3.0) == 0.0  # relative to the reference
+
+
+def test_controller_steering_rate_limit():
+    import numpy as np
+
+    from planner.control import ControllerConfig, TrajectoryController
+    from planner.types import EgoState, Trajectory
+
+    t = 0.1 * np.arange(31)
+    plan = Trajectory(t, 7.0 * t, np.minimum(4.0, 7.0 * t * 0.6), np.full(31, 0.5), np.full(31, 7.0), np.zeros(31), np.zeros(31))
+    ego = EgoState(0.0, 0.0, 0.0, 7.0, steering=0.1)
+    _, free = TrajectoryController().control(ego, plan)
+    _, limited = TrajectoryController(ControllerConfig(steer_rate_max_radps=0.5)).control(ego, plan)
+    assert free > 0.3  # pure pursuit alone jumps
+    assert limited == pytest.approx(0.1 + 0.5 * 0.1)
+    with pytest.raises(ValueError, match="steer_rate_max_radps"):
+        ControllerConfig(steer_rate_max_radps=0.0)
