@@ -52,8 +52,9 @@ class MpcLimits:
     accel_min_mps2 / accel_max_mps2 [m/s^2] within +-5 (highway-env); steer_max_rad [rad]
     <= pi/4; jerk_max_mps3 [m/s^3] bounds |da/dt|; steer_rate_max_radps [rad/s] bounds
     |d delta/dt|; speed_max_mps [m/s] (speed >= 0 always); lateral_accel_max_mps2 [m/s^2]
-    caps the steering per stage at the nominal speed (see planner.mpc._steer_limits): ~0.8 g,
-    what a dry road gives a tyre, so no plan asks for a turn a real car could not make.
+    caps the steering per stage at a speed fixed before the solve (planner.mpc._steer_limits
+    and build_problem say which; a plan faster than it can exceed the limit somewhat): ~0.8 g,
+    what a dry road gives a tyre.
     """
 
     accel_min_mps2: float = -SIM_ACCEL_LIMIT_MPS2

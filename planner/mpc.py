@@ -695,8 +695,10 @@ def _yield_paths(obstacles, t: np.ndarray):
         if ob.speed < 0.5:
             continue
         start = np.array([ob.x, ob.y])
+        # An empty forecast (no samples) or a non-positive step is unusable: such an obstacle
+        # falls back to constant velocity (an empty one raised IndexError below, found in review).
         modes = [fc for j, fc in enumerate(ob.forecasts)
-                 if (j == 0 or fc.probability >= YIELD_MIN_MODE_PROBABILITY)
+                 if (j == 0 or fc.probability >= YIELD_MIN_MODE_PROBABILITY) and fc.positions.shape[0] >= 1 and fc.dt_s > 0
                  and np.all(np.isfinite(fc.positions)) and np.all(np.isfinite(fc.headings))]
         if not modes:
             pos = start + t[:, None] * np.array([ob.vx, ob.vy])
@@ -709,7 +711,7 @@ def _yield_paths(obstacles, t: np.ndarray):
             pos = np.stack([np.interp(t, times, pts[:, 0]), np.interp(t, times, pts[:, 1])], axis=-1)
             past = t > times[-1]
             if past.any():
-                v_end = (pts[-1] - pts[-2]) / fc.dt_s
+                v_end = (pts[-1] - pts[-2]) / fc.dt_s  # pts has >= 2 rows: the start and >= 1 sample
                 pos[past] = pts[-1] + (t[past] - times[-1])[:, None] * v_end
             yield ob, pos, np.interp(t, times, np.unwrap(heads))
 
@@ -917,8 +919,12 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     p[sl["ref_heading"]] = ref_heading
     p[sl["v_target"]] = v_tgt
     p[sl["v_nominal"]] = v_nom
-    # The box's speed: as fast as the plan could be at stage k (an evasive plan accelerates
-    # past the nominal speed, measured: 14 -> 22 m/s in 3 s, so boxes at v_nom gave 11 m/s^2).
+    # The box's speed: the nominal speed, raised toward the target as fast as the plan could
+    # accelerate (an evasive plan accelerates past the nominal speed, measured: 14 -> 22 m/s in
+    # 3 s, so boxes at v_nom gave 11 m/s^2). Not an upper bound on the plan's speed: a plan that
+    # keeps a speed above v_box (starting faster than its target, or above a lowered follow
+    # target) turns harder than the limit, up to ~10 m/s^2 in review probes; the controller's
+    # cap at the current speed still holds the command executed.
     v_box = np.minimum(v0 + lim.accel_max_mps2 * dt * np.arange(n), np.maximum(v_nom[:-1], float(np.max(v_tgt))))
     p[sl["steer_limit"]] = _steer_limits(v_box, float(u_prev[1]), cfg)
     p[sl["edge_right"]] = edge_right

@@ -425,3 +425,12 @@ def test_an_escape_plan_may_not_leave_the_road_further_than_the_plan_it_replaces
     res_free = free.plan(inp)
     assert "escape guess used" in res_free.stats.reason
     assert np.max(np.abs(res_free.trajectory.y)) > 1.0 + ruled.ESCAPE_EDGE_TOLERANCE_M / 2
+
+
+def test_an_empty_forecast_falls_back_to_constant_velocity_in_the_yield_check(sqp_planner):
+    from planner.types import Forecast, Obstacle
+
+    empty = Obstacle(9, 30.0, -10.0, 0.0, 5.0, 2.0, 7.0, 0.0, (Forecast(np.zeros((0, 2)), np.zeros(0), 1.0, 0.1),))
+    sqp_planner.reset()
+    res = sqp_planner.plan(_inp(EgoState(0.0, 4.0, 0.0, 10.0), [empty]))
+    assert res.status is PlanStatus.OK, res.stats.reason
