@@ -40,12 +40,12 @@ class ControllerConfig:
                 raise ValueError(f"controller.{name} must be > 0")
 
 
-def steering_for_curvature(curvature):
+def steering_for_curvature(curvature, wheelbase: float = WHEELBASE_M):
     """Front-wheel angle [rad] whose steady-state path curvature [1/m] is `curvature` under
     highway-env's model: yaw rate = v sin(beta) / (L/2), path heading psi + beta, beta = atan(tan(delta)/2).
     For the CoG path, curvature = 2 sin(beta) / L, so beta = asin(kappa L / 2), delta = atan(2 tan beta).
     A float for a float, an array for an array."""
-    s = np.clip(np.asarray(curvature, dtype=float) * WHEELBASE_M / 2.0, -0.99, 0.99)
+    s = np.clip(np.asarray(curvature, dtype=float) * wheelbase / 2.0, -0.99, 0.99)
     steer = np.arctan(2.0 * np.tan(np.arcsin(s)))
     return float(steer) if steer.ndim == 0 else steer
 
@@ -53,12 +53,11 @@ def steering_for_curvature(curvature):
 def steering_limit_for_lateral_accel(speed, lateral_accel_max: float, wheelbase: float = WHEELBASE_M,
                                      steer_max: float = float(np.pi / 4)):
     """Largest |front-wheel angle| [rad] whose steady turn at `speed` [m/s] has lateral
-    acceleration v * yaw rate = v^2 sin(beta) / (L/2) <= lateral_accel_max [m/s^2], capped at
-    steer_max (highway-env's model, as in `steering_for_curvature`). At standstill: steer_max.
-    A float for a float, an array for an array."""
+    acceleration v^2 * curvature <= lateral_accel_max [m/s^2], capped at steer_max: the
+    steering of curvature lateral_accel_max / v^2 (`steering_for_curvature`, highway-env's
+    model). At standstill: steer_max. A float for a float, an array for an array."""
     v2 = np.maximum(np.asarray(speed, dtype=float), 0.0) ** 2
-    sin_beta = np.clip(lateral_accel_max * 0.5 * wheelbase / np.maximum(v2, 1e-9), 0.0, 0.999)
-    steer = np.minimum(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))), steer_max)
+    steer = np.minimum(steering_for_curvature(lateral_accel_max / np.maximum(v2, 1e-9), wheelbase), steer_max)
     return float(steer) if steer.ndim == 0 else steer
 
 
