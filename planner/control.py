@@ -37,7 +37,7 @@ class ControllerConfig:
         for name in ("min_lookahead_m", "lookahead_time_s", "speed_gain", "accel_max_mps2", "steer_max_rad", "lateral_accel_max_mps2",
                      "steer_rate_max_radps"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"controller.{name} must be > 0")
+                raise ValueError(f"controller.{name} must be a number > 0; got {getattr(self, name)!r}")
 
 
 def steering_for_curvature(curvature, wheelbase: float = WHEELBASE_M):
