@@ -119,6 +119,7 @@ class ProblemData:
     slot_heading: np.ndarray
     notes: tuple[str, ...] = ()
     lane_width_m: float = 4.0
+    box_speed: np.ndarray | None = None  # (N,) [m/s] the speeds the steering box was computed for
 
 
 @dataclass(frozen=True)
@@ -921,8 +922,8 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     # accelerate (an evasive plan accelerates past the nominal speed, measured: 14 -> 22 m/s in
     # 3 s, so boxes at v_nom gave 11 m/s^2). Not an upper bound on the plan's speed: a plan that
     # keeps a speed above v_box (starting faster than its target, or above a lowered follow
-    # target) turns harder than the limit, up to ~10 m/s^2 in review probes; the controller's
-    # cap at the current speed still holds the command executed.
+    # target) could turn harder than the limit (up to ~10 m/s^2 in review probes), so
+    # `MpcPlanner` re-solves such a plan once with the box at the plan's own speeds.
     v_box = np.minimum(v0 + lim.accel_max_mps2 * dt * np.arange(n), np.maximum(v_nom[:-1], float(np.max(v_tgt))))
     p[sl["steer_limit"]] = _steer_limits(v_box, float(u_prev[1]), cfg)
     p[sl["edge_right"]] = edge_right
@@ -934,7 +935,7 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     p[sl["weights"]] = nlp.weights
     return ProblemData(x0=x0, u_prev=u_prev, p=p, slot_keys=tuple(keys), slot_axes=plain_axes,
                        slot_xy=slot_xy, slot_heading=slot_head, notes=tuple(notes),
-                       lane_width_m=float(reference.value_at("width_m", np.array([s0]))[0]))
+                       lane_width_m=float(reference.value_at("width_m", np.array([s0]))[0]), box_speed=v_box)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1056,6 +1057,8 @@ class MpcPlanner:
             outcome = self._solve(data, w0, y0)
             self.last_first_solve_ms = outcome.solve_time_ms
             outcome = self._escape(data, outcome)
+            data, outcome = self._hold_turn_limit(data, outcome)
+            self.last_problem = data
         except Exception as exc:  # numerical trouble in CasADi/OSQP must become a fallback
             data, outcome = None, SolveOutcome(False, None, reason=f"solver exception: {exc!r}")
 
@@ -1108,6 +1111,39 @@ class MpcPlanner:
             return dataclasses.replace(outcome, solve_time_ms=spent)
         note = "; ".join(r for r in (best.reason, "escape guess used") if r)
         return dataclasses.replace(best, reason=note, solve_time_ms=spent)
+
+    def _hold_turn_limit(self, data: ProblemData, outcome: SolveOutcome) -> tuple[ProblemData, SolveOutcome]:
+        """Re-solve once where the plan turns harder than limits.lateral_accel_max_mps2 at its
+        own speed: the steering box was computed before the solve for `data.box_speed`, and a
+        plan that keeps a higher speed (it starts faster than its target, or stays above a
+        lowered follow speed) gets a box that is too wide for it (review probes: 9.7-10.0 m/s^2
+        against 8). The second solve takes the box at max(box speed, plan speed) per stage and
+        starts from the first plan; its own plan is kept if it solves (a still faster plan is
+        left to the controller's cap at the current speed), else the first one is, with a note.
+        Returns the problem the kept plan solves and its outcome (solve time: both solves)."""
+        nlp, cfg = self.nlp, self.config
+        if not outcome.ok or data.box_speed is None or not np.isfinite(cfg.limits.lateral_accel_max_mps2):
+            return data, outcome
+        X, U = nlp.unpack(outcome.w)
+        v_plan = np.maximum(X[:-1, 3], X[1:, 3])  # the faster end of each stage
+        v_box = np.maximum(data.box_speed, v_plan)
+        limit = _steer_limits(v_box, float(data.u_prev[1]), cfg)
+        if np.all(np.abs(U[:, 1]) <= limit + self.TURN_LIMIT_TOLERANCE_RAD):
+            return data, outcome
+        p = data.p.copy()
+        p[nlp.param_slices["steer_limit"]] = limit
+        tight = dataclasses.replace(data, p=p, box_speed=v_box)
+        cand = self._solve(tight, nlp.project(U, tight), outcome.y)
+        spent = outcome.solve_time_ms + cand.solve_time_ms
+        if cand.ok:
+            note = "; ".join(r for r in (cand.reason, "re-solved with the steering box at the plan's speeds") if r)
+            return tight, dataclasses.replace(cand, reason=note, solve_time_ms=spent)
+        note = "; ".join(r for r in (outcome.reason, f"re-solve at the plan's speeds failed ({cand.reason}): first plan kept") if r)
+        return data, dataclasses.replace(outcome, reason=note, solve_time_ms=spent)
+
+    # Steering [rad] a plan may exceed its box at its own speed by before it is re-solved (the
+    # QP's bounds hold to OSQP's tolerance, not exactly).
+    TURN_LIMIT_TOLERANCE_RAD = 1e-4
 
     # ... and so does a shallower intrusion (normalised slack above this) whose deepest point
     # lies on the keep-out's centreline (|lateral| / lateral semi-axis below SADDLE_LATERAL):

@@ -347,6 +347,31 @@ def test_plans_keep_the_lateral_acceleration_limit():
     assert np.max(np.abs(_steady_lateral_accel(res_loose.trajectory.speed[:-1], res_loose.trajectory.steering[:-1]))) > 12.0
 
 
+def test_a_plan_faster_than_its_steering_box_is_re_solved_at_its_own_speeds():
+    """15 m/s toward a car standing 15 m ahead: the follow target drops, the box is computed for
+    the lowered speeds, and the escape plan keeps ~15 m/s while it swerves. Re-solved with the
+    box at the plan's own speeds it stays at the limit (8.1 m/s^2 with the re-solved plan a
+    little faster again, measured); without the re-solve it turned at 9.7 m/s^2."""
+    inp = _inp(EgoState(0.0, 4.0, 0.0, 15.0), [constant_velocity_obstacle(3, 15.0, 4.0, 0.0)])
+
+    def peak(planner):
+        res = planner.plan(inp)
+        assert res.status is PlanStatus.OK, res.stats.reason
+        tr = res.trajectory
+        return res, float(np.max(np.abs(_steady_lateral_accel(np.maximum(tr.speed[:-1], tr.speed[1:]), tr.steering[:-1]))))
+
+    fixed = MpcPlanner(make_config(time_budget_ms=1e4))
+    res, a_fixed = peak(fixed)
+    assert "re-solved with the steering box at the plan's speeds" in res.stats.reason
+    assert a_fixed <= 1.02 * fixed.config.limits.lateral_accel_max_mps2
+    assert np.max(fixed.last_problem.box_speed) > 15.0  # the box's speeds were raised to the plan's
+
+    first_only = MpcPlanner(make_config(time_budget_ms=1e4))
+    first_only._hold_turn_limit = lambda data, outcome: (data, outcome)
+    _, a_first = peak(first_only)
+    assert a_first > 9.0, a_first  # what the re-solve is for
+
+
 def test_a_last_steering_beyond_the_lateral_limit_eases_off_at_the_rate_limit(sqp_planner):
     """25 m/s with 0.2 rad still applied (the limit there is 0.064 rad): the box gives way to
     what the rate limit can reach, so the QP stays feasible, and the steering comes back inside."""
