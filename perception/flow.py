@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from perception.partition import MultiHeadAttention, cached_on_parameters
+from perception.partition import MultiHeadAttention, attention, cached_on_parameters
 
 
 def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
@@ -182,3 +182,71 @@ class TokenFusion(nn.Module):
 
     def forward(self, tokens: list[torch.Tensor]) -> torch.Tensor:
         return self.proj(self.norm(torch.cat(tokens, dim=-1)))
+
+
+def paired_flow_inference(spatial: SpatialFlow, temporal: TemporalFlow, tokens: torch.Tensor, prev_first: torch.Tensor,
+                          prev_tokens: torch.Tensor, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inference only: `spatial(tokens, prev_first)` and `temporal.step(prev_tokens, t)` at once.
+
+    tokens (B, L, 2, Kh, R, C), prev_first (B, L, 2, R, C), prev_tokens (B, L, U, R, C) with
+    U = 2 Kh. Returns (spatial (B, L, 2, Kh, R, C), temporal (B, L, U, R, C)), the same formulas.
+
+    Why: both modules run a GRU cell and a pre-norm cross-attention on as many tokens (U R per
+    level) of the same width, so their matrix products and element-wise steps can share one
+    batched call each (the two weight sets stacked, cached until a parameter changes), and the
+    temporal flow's position embeddings fold into per-token projection biases
+    (W (x + pos) + b = W x + (W pos + b)). Only the attention itself (spatial: within each
+    unit's R rows; temporal: across all units) runs per module. At this model's size every
+    step is a few microseconds of arithmetic behind a fixed per-call overhead, so the flow's
+    cost is the number of calls (`egoflow bench` measures the model).
+    """
+    B, L, two, Kh, R, C = tokens.shape
+    S = B * L * two * Kh * R
+    t = min(t, temporal.queries.shape[1] - 1)
+    s_in = torch.cat([prev_first[:, :, :, None], tokens[:, :, :, :-1]], dim=3)  # f_{j-1}
+    x = torch.stack([s_in.reshape(S, C), prev_tokens.reshape(S, C)])  # (2, S, C)
+    grus = (spatial.gru, temporal.gru)
+    crosses = (spatial.cross, temporal.cross)
+
+    def build():
+        hid = torch.stack([(spatial.queries + spatial.row_embed).expand(B, L, two, Kh, R, C).reshape(S, C),
+                           (temporal.queries[:, t] + temporal.row_embed).expand(B, L, two * Kh, R, C).reshape(S, C)])
+        gh = torch.stack([F.linear(h, g.weight_hh, g.bias_hh) for h, g in zip(hid, grus)])  # (2, S, 3C)
+        rows = torch.stack([g.bias_ih for g in grus])[:, None] + torch.cat([gh[..., : 2 * C], torch.zeros_like(hid)], -1)
+        w_ih = torch.stack([g.weight_ih.t() for g in grus]).contiguous()  # (2, C, 3C)
+        pos = temporal.unit_pos.transpose(0, 1).expand(B, L, two * Kh * R, C).reshape(S, C)
+        norms = [(c.norm_q, c.norm_kv) for c in crosses]
+        gamma_q = torch.stack([nq.weight for nq, _ in norms])[:, None]
+        beta_q = torch.stack([nq.bias for nq, _ in norms])[:, None]
+        gamma_kv = torch.stack([nkv.weight for _, nkv in norms])[:, None]
+        beta_kv = torch.stack([nkv.bias for _, nkv in norms])[:, None]
+        att = [c.attn for c in crosses]
+        w_q = torch.stack([a.q.weight.t() for a in att]).contiguous()  # (2, C, C)
+        b_q = torch.stack([att[0].q.bias.expand(S, C), att[1].q.bias + F.linear(pos, att[1].q.weight)])
+        w_kv = torch.stack([torch.cat([a.k.weight, a.v.weight]).t() for a in att]).contiguous()  # (2, C, 2C)
+        b_kv = torch.stack([torch.cat([att[0].k.bias, att[0].v.bias]).expand(S, 2 * C),
+                            torch.cat([att[1].k.bias + F.linear(pos, att[1].k.weight), att[1].v.bias.expand(S, C)], -1)])
+        w_out = torch.stack([a.out.weight.t() for a in att]).contiguous()
+        b_out = torch.stack([a.out.bias for a in att])[:, None]
+        return (rows.contiguous(), gh[..., 2 * C:].contiguous(), hid, w_ih, gamma_q, beta_q, gamma_kv, beta_kv,
+                w_q, b_q, w_kv, b_kv, w_out, b_out)
+
+    params = lambda: tuple(p for mod in (spatial, temporal) for p in (mod.queries, mod.row_embed)) + (temporal.unit_pos,) + tuple(
+        p for mod in (*grus, *crosses) for p in mod.parameters())
+    (rows, h_n, hid, w_ih, gamma_q, beta_q, gamma_kv, beta_kv, w_q, b_q, w_kv, b_kv, w_out, b_out) = cached_on_parameters(
+        spatial, ("paired", t, B, L, Kh, R), params, build)
+    # GRU cells (nn.GRUCell's formula, the hidden half precomputed: see gru_constant_hidden).
+    gi = torch.baddbmm(rows, x, w_ih)
+    r, z = torch.sigmoid(gi[..., : 2 * C]).chunk(2, dim=-1)
+    q_hat = torch.lerp(torch.tanh(torch.addcmul(gi[..., 2 * C:], r, h_n)), hid, z)  # transition states (2, S, C)
+    # Pre-norm cross-attention, q = the GRU input, kv = the transition state.
+    eps = spatial.cross.norm_q.eps
+    qn = torch.addcmul(beta_q, F.layer_norm(x, (C,), eps=eps), gamma_q)
+    kvn = torch.addcmul(beta_kv, F.layer_norm(q_hat, (C,), eps=eps), gamma_kv)
+    q = torch.baddbmm(b_q, qn, w_q)
+    k, v = torch.baddbmm(b_kv, kvn, w_kv).chunk(2, dim=-1)
+    heads = spatial.cross.attn.heads
+    a_s = attention(q[0].reshape(-1, R, C), k[0].reshape(-1, R, C), v[0].reshape(-1, R, C), heads)
+    a_t = attention(q[1].reshape(B * L, -1, C), k[1].reshape(B * L, -1, C), v[1].reshape(B * L, -1, C), heads)
+    out = torch.baddbmm(torch.add(x, b_out), torch.stack([a_s.reshape(S, C), a_t.reshape(S, C)]), w_out)
+    return out[0].reshape(tokens.shape), out[1].reshape(B, L, two * Kh, R, C)

@@ -24,7 +24,7 @@ from torch import nn
 
 from perception.backbone import Backbone
 from perception.config import ConfigError, PerceptionConfig, config_from_dict
-from perception.flow import SpatialFlow, TemporalFlow, TokenFusion
+from perception.flow import SpatialFlow, TemporalFlow, TokenFusion, paired_flow_inference
 from perception.geometry import partition_start_column, scaled_unit_sizes, unit_size_scales
 from perception.heads import (NUM_LEVELS, DecoderLayer, DenseAuxHead, MotionHead, dense_loss, dense_targets,
                               encode_boxes, focal_loss, hungarian_match, relative_transforms)
@@ -219,24 +219,32 @@ class FlowADModel(nn.Module):
             tok = cur.tokens  # (B, L, 2, Kh, R, C)
             Lf, R, C = tok.shape[1], tok.shape[4], tok.shape[5]
             preds = []
-            if self.spatial is not None:
+            if self.spatial is not None and self.temporal is not None and not torch.is_grad_enabled():
+                # Inference: both predictions in shared batched calls (same formulas).
                 prev = frames[-2] if len(frames) > 1 else cur
-                s_pred = self.spatial(tok, prev.tokens[:, :, :, 0])
-                if fl.prediction_losses and self.training:
-                    aux["spatial_kl"] = self.spatial.loss(s_pred, tok, fl.kl_alpha)
-                preds.append(s_pred)
-            if self.temporal is not None:
-                seq = [f.tokens.reshape(B, Lf, self.U, R, C) for f in frames]
-                train_all = self.training and fl.prediction_losses
-                steps = range(1, len(seq)) if train_all else [max(1, len(seq) - 1)]
-                kls = []
-                for t in steps:
-                    t_pred = self.temporal.step(seq[t - 1] if len(seq) > 1 else seq[0], t)
-                    if train_all:
-                        kls.append(self.temporal.loss(t_pred, seq[t], fl.kl_alpha))
-                if kls:
-                    aux["temporal_kl"] = torch.stack(kls).mean()
-                preds.append(t_pred.reshape(tok.shape))
+                t = max(1, len(frames) - 1)
+                s_pred, t_pred = paired_flow_inference(self.spatial, self.temporal, tok, prev.tokens[:, :, :, 0],
+                                                       frames[t - 1].tokens.reshape(B, Lf, self.U, R, C), t)
+                preds = [s_pred, t_pred.reshape(tok.shape)]
+            else:
+                if self.spatial is not None:
+                    prev = frames[-2] if len(frames) > 1 else cur
+                    s_pred = self.spatial(tok, prev.tokens[:, :, :, 0])
+                    if fl.prediction_losses and self.training:
+                        aux["spatial_kl"] = self.spatial.loss(s_pred, tok, fl.kl_alpha)
+                    preds.append(s_pred)
+                if self.temporal is not None:
+                    seq = [f.tokens.reshape(B, Lf, self.U, R, C) for f in frames]
+                    train_all = self.training and fl.prediction_losses
+                    steps = range(1, len(seq)) if train_all else [max(1, len(seq) - 1)]
+                    kls = []
+                    for t in steps:
+                        t_pred = self.temporal.step(seq[t - 1] if len(seq) > 1 else seq[0], t)
+                        if train_all:
+                            kls.append(self.temporal.loss(t_pred, seq[t], fl.kl_alpha))
+                    if kls:
+                        aux["temporal_kl"] = torch.stack(kls).mean()
+                    preds.append(t_pred.reshape(tok.shape))
             delta = self.fusion(preds) if self.fusion is not None else None  # (B, L, 2, Kh, R, C)
             for i, lvl in enumerate(self.flow_levels):
                 geom = cur.geoms[lvl]

@@ -286,6 +286,8 @@ class LocalAggregation(nn.Module):
                 self.reduce.weight[i, centre + i] = 1.0
 
     def forward(self, units: torch.Tensor) -> torch.Tensor:
+        if not torch.is_grad_enabled():
+            return self._forward_inference(units)
         B, C, h, _, Kh, P = units.shape
         seq = units_to_ring_order(units).reshape(B, C, h, 2 * Kh * P)  # ring-ordered columns
         pad = (self.n // 2) * P
@@ -299,6 +301,39 @@ class LocalAggregation(nn.Module):
             local = x.reshape(B, h, 2 * Kh, self.n * P, C).permute(0, 4, 1, 2, 3)
         out = self.reduce(local)  # (B, C, h, U, P)
         return units_from_ring_order(out)
+
+    def _forward_inference(self, units: torch.Tensor) -> torch.Tensor:
+        """`forward` without grad in fewer calls (the same formula): every unit's window is
+        gathered channels-last in one index_select (ring order, wrap and window folded into one
+        index), the reduction over the window is one matrix product, and one more index_select
+        puts the units back in halves order. Returns (B, C, h, 2, Kh, P) as a permuted view."""
+        B, C, h, two, Kh, P = units.shape
+        U, nP = two * Kh, self.n * P
+        window, to_halves = self._indices(Kh, P)
+        x = units.permute(0, 2, 3, 4, 5, 1).reshape(B * h, U * P, C).index_select(1, window).view(B * h * U, nP, C)
+        if self.attention:
+            xn = self.norm(x)
+            q = xn + self.pos
+            x = x + self.attn(q, q, xn)
+        y = torch.matmul(self.reduce.weight, x).add_(self.reduce.bias[:, None])  # (B h U, P, C), ring order
+        y = y.view(B, h, U, P, C).index_select(2, to_halves)
+        return y.view(B, h, two, Kh, P, C).permute(0, 5, 1, 2, 3, 4)
+
+    def _indices(self, Kh: int, P: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(window (U n P,), to_halves (U,)) long: for ring-order unit u and window column j, the
+        halves-order column (half Kh P + k P + p) that `forward`'s ring order, wrap padding and
+        unfold put there; and the ring-order unit of each halves-order unit."""
+        cache = self.__dict__.setdefault("_index_cache", {})
+        key = (Kh, P)
+        if key not in cache:
+            U = 2 * Kh
+            ring_unit = torch.arange(U)
+            halves_of_ring = torch.where(ring_unit < Kh, Kh - 1 - ring_unit, ring_unit)  # [L_{Kh-1}..L_0, R_0..]
+            col = (ring_unit[:, None] * P - (self.n // 2) * P + torch.arange(self.n * P)[None]) % (U * P)
+            window = (halves_of_ring[col // P] * P + col % P).reshape(-1)
+            to_halves = torch.cat([Kh - 1 - torch.arange(Kh), Kh + torch.arange(Kh)])
+            cache[key] = (window, to_halves)
+        return cache[key]
 
 
 def unit_row_tokens(units: torch.Tensor, rows: int) -> torch.Tensor:

@@ -171,6 +171,47 @@ def test_gru_with_constant_hidden_equals_grucell_and_follows_parameter_changes()
         assert torch.allclose(got, gru(x, h.expand(5, 8)), atol=1e-6)
 
 
+def test_paired_flow_inference_equals_the_two_modules_and_follows_parameter_changes():
+    from perception.flow import paired_flow_inference
+
+    torch.manual_seed(0)
+    L, Kh, R, C, T = 2, 3, 2, 16, 3
+    spatial = SpatialFlow(dim=C, num_levels=L, units_per_half=Kh, rows=R, num_heads=4, latent_dim=4)
+    temporal = TemporalFlow(dim=C, num_levels=L, num_units=2 * Kh, rows=R, num_frames=T, num_heads=4, latent_dim=4)
+    with torch.no_grad():
+        for p in [*spatial.parameters(), *temporal.parameters()]:
+            p.normal_(0.0, 0.3)  # non-trivial embeddings, norms and biases everywhere
+    tokens, prev_tokens = torch.randn(1, L, 2, Kh, R, C), torch.randn(1, L, 2 * Kh, R, C)
+    prev_first = torch.randn(1, L, 2, R, C)
+    with torch.no_grad():
+        for t in (1, 2, 5):  # 5: past the last query set, as TemporalFlow.step clamps it
+            s_new, t_new = paired_flow_inference(spatial, temporal, tokens, prev_first, prev_tokens, t)
+            with torch.enable_grad():
+                s_ref, t_ref = spatial(tokens, prev_first), temporal.step(prev_tokens, t)
+            assert torch.allclose(s_new, s_ref, atol=1e-5) and torch.allclose(t_new, t_ref, atol=1e-5), t
+        temporal.unit_pos.add_(0.5)  # the cached stacked weights and folded biases must not go stale
+        spatial.cross.attn.q.weight.mul_(-1.0)
+        s_new, t_new = paired_flow_inference(spatial, temporal, tokens, prev_first, prev_tokens, 2)
+    s_ref, t_ref = spatial(tokens, prev_first), temporal.step(prev_tokens, 2)
+    assert torch.allclose(s_new, s_ref, atol=1e-5) and torch.allclose(t_new, t_ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("attention, unit_size, units_per_half, agg_range",
+                         [(True, 1, 12, 3), (False, 8, 12, 3), (True, 2, 6, 5), (False, 4, 6, 1), (True, 4, 2, 3)])
+def test_aggregation_inference_path_equals_the_training_path(attention, unit_size, units_per_half, agg_range):
+    torch.manual_seed(0)
+    agg = LocalAggregation(dim=16, unit_size=unit_size, agg_range=agg_range, attention=attention, num_heads=4)
+    with torch.no_grad():
+        for p in agg.parameters():
+            p.add_(torch.randn_like(p) * 0.3)  # off the identity initialisation
+    units = torch.randn(2, 16, 3, 2, units_per_half, unit_size)
+    plain = agg(units)
+    with torch.no_grad():
+        fast = agg(units)
+    assert fast.shape == plain.shape
+    assert torch.allclose(fast, plain.detach(), atol=1e-5)
+
+
 def test_anchor_x_power_packs_the_rows_near_the_ego():
     cfg = PerceptionConfig()
     even = FlowADModel(cfg).init_boxes.detach()[:49, 0].reshape(7, 7)[:, 0]
@@ -213,7 +254,8 @@ def test_broadcast_attention_equals_the_matrix_product_path(monkeypatch):
 
 def test_inference_fast_paths_equal_the_training_paths(small_config, batch_factory):
     # With grad off the model takes its inference paths (cached GRU hidden half, folded
-    # enhancement keys/values, memoised single-frame geometry); they must give the outputs of
+    # enhancement keys/values, memoised single-frame geometry, the spatial and temporal flow in
+    # shared batched calls, the gathered aggregation windows); they must give the outputs of
     # the plain paths it takes with grad on. Random weights everywhere (the zero-initialised
     # output layers would hide the enhancement and fusion).
     torch.manual_seed(0)
