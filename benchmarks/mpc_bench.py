@@ -5,7 +5,9 @@ each solver warm-starts from its own previous solution, as in closed loop) throu
 planners built from the same config, one per solver, alternating problem by problem so
 machine load affects both alike. Both evaluate the objective and the constraint violation
 with the same CasADi functions on the same parameters (planner.mpc.build_problem depends on
-the input only), so the objectives are comparable.
+the input only), so the objectives are comparable. (After the first solve, the steering box
+re-evaluated at the plan's own speeds and a stopping plan in place of a plan through an
+obstacle depend on each solver's own plan: see planner.mpc's docstring. Both are rare.)
 
 Problems recorded from closed-loop runs (the real suite, mpc-gt driving):
 `record_closed_loop_problems(scenarios, seeds, steps)`; `save_problems` / `load_problems`

@@ -202,6 +202,8 @@ def paired_flow_inference(spatial: SpatialFlow, temporal: TemporalFlow, tokens: 
     """
     B, L, two, Kh, R, C = tokens.shape
     S = B * L * two * Kh * R
+    if prev_tokens.shape != (B, L, two * Kh, R, C) or temporal.unit_pos.shape[2] != two * Kh * R:
+        raise ValueError(f"temporal tokens {tuple(prev_tokens.shape)} do not match the spatial ones {tuple(tokens.shape)}")
     t = min(t, temporal.queries.shape[1] - 1)
     s_in = torch.cat([prev_first[:, :, :, None], tokens[:, :, :, :-1]], dim=3)  # f_{j-1}
     x = torch.stack([s_in.reshape(S, C), prev_tokens.reshape(S, C)])  # (2, S, C)
@@ -234,7 +236,7 @@ def paired_flow_inference(spatial: SpatialFlow, temporal: TemporalFlow, tokens: 
     params = lambda: tuple(p for mod in (spatial, temporal) for p in (mod.queries, mod.row_embed)) + (temporal.unit_pos,) + tuple(
         p for mod in (*grus, *crosses) for p in mod.parameters())
     (rows, h_n, hid, w_ih, gamma_q, beta_q, gamma_kv, beta_kv, w_q, b_q, w_kv, b_kv, w_out, b_out) = cached_on_parameters(
-        spatial, ("paired", t, B, L, Kh, R), params, build)
+        spatial, ("paired", id(temporal), t, B, L, Kh, R), params, build)
     # GRU cells (nn.GRUCell's formula, the hidden half precomputed: see gru_constant_hidden).
     gi = torch.baddbmm(rows, x, w_ih)
     r, z = torch.sigmoid(gi[..., : 2 * C]).chunk(2, dim=-1)
@@ -245,8 +247,8 @@ def paired_flow_inference(spatial: SpatialFlow, temporal: TemporalFlow, tokens: 
     kvn = torch.addcmul(beta_kv, F.layer_norm(q_hat, (C,), eps=eps), gamma_kv)
     q = torch.baddbmm(b_q, qn, w_q)
     k, v = torch.baddbmm(b_kv, kvn, w_kv).chunk(2, dim=-1)
-    heads = spatial.cross.attn.heads
-    a_s = attention(q[0].reshape(-1, R, C), k[0].reshape(-1, R, C), v[0].reshape(-1, R, C), heads)
-    a_t = attention(q[1].reshape(B * L, -1, C), k[1].reshape(B * L, -1, C), v[1].reshape(B * L, -1, C), heads)
+    a_s = attention(q[0].reshape(-1, R, C), k[0].reshape(-1, R, C), v[0].reshape(-1, R, C), spatial.cross.attn.heads)
+    a_t = attention(q[1].reshape(B * L, -1, C), k[1].reshape(B * L, -1, C), v[1].reshape(B * L, -1, C),
+                    temporal.cross.attn.heads)
     out = torch.baddbmm(torch.add(x, b_out), torch.stack([a_s.reshape(S, C), a_t.reshape(S, C)]), w_out)
     return out[0].reshape(tokens.shape), out[1].reshape(B, L, two * Kh, R, C)

@@ -219,8 +219,9 @@ class FlowADModel(nn.Module):
             tok = cur.tokens  # (B, L, 2, Kh, R, C)
             Lf, R, C = tok.shape[1], tok.shape[4], tok.shape[5]
             preds = []
-            if self.spatial is not None and self.temporal is not None and not torch.is_grad_enabled():
-                # Inference: both predictions in shared batched calls (same formulas).
+            if self.spatial is not None and self.temporal is not None and not torch.is_grad_enabled() and not self.training:
+                # Inference: both predictions in shared batched calls (same formulas; in
+                # training mode the other path also returns the KL terms, with or without grad).
                 prev = frames[-2] if len(frames) > 1 else cur
                 t = max(1, len(frames) - 1)
                 s_pred, t_pred = paired_flow_inference(self.spatial, self.temporal, tok, prev.tokens[:, :, :, 0],

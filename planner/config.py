@@ -84,7 +84,13 @@ class ClearanceConfig:
     centre, aligned with its heading, that contains the Minkowski sum of both boxes
     (semi-axes 2**0.25 x the sums of half-sizes) plus margins: margin_long_m [m] at both ends, and a
     headway on the end facing the ego: headway_s x ego speed [m] behind a car ahead of the ego,
-    headway_s / 2 x its speed in front of a car behind it; margin_lat_m [m] across. max_slots: how many obstacle-forecast pairs the QP has room for (a fixed
+    headway_s / 2 x its speed in front of a car behind it; margin_lat_m [m] across.
+    headway_speed: which ego speed the headway behind a car ahead scales with: "current" (the
+    speed now, for the whole horizon; the default) or "plan" (the plan's own speed at each
+    stage, so a plan that slows down behind a car needs less room). With "current" a plan
+    that stops behind a standing car inside that room pays more than one driving through it
+    (see planner.mpc); "plan" fixes that in isolation, but `mpc-gt` crashed in 7 of 80
+    episodes against 3 with it (seeds 0-9, more at the junctions), so it stays off. max_slots: how many obstacle-forecast pairs the QP has room for (a fixed
     sparsity pattern needs a fixed number); range_m [m]: pairs farther than this from the
     nominal ego motion at every step are ignored. edge_margin_m [m]: distance kept from the road
     edge by the ego's side.
@@ -96,9 +102,12 @@ class ClearanceConfig:
     margin_lat_m: float = 0.3
     headway_s: float = 0.8
     edge_margin_m: float = 0.2
+    headway_speed: str = "current"
 
     def __post_init__(self) -> None:
         p = ""  # from_dict prefixes the section path
+        _check(self.headway_speed in ("plan", "current"), p + "headway_speed",
+               f"must be 'plan' or 'current'; got {self.headway_speed!r}")
         _check(isinstance(self.max_slots, int) and not isinstance(self.max_slots, bool) and 1 <= self.max_slots <= 32,
                p + "max_slots", f"must be an int in [1, 32]; got {self.max_slots!r}")
         _positive(self, "range_m", prefix=p)
@@ -188,7 +197,9 @@ class MpcConfig:
     brake_decel_mps2 [m/s^2] of the braking fallback, max_shifted_fallbacks: how many frames
     in a row the shifted previous plan may stand in before braking, limits, clearance,
     solver, and weights: cost term -> weight (every name must be registered in
-    planner.costs.COST_TERMS; a term left out has weight 0)."""
+    planner.costs.COST_TERMS; a term left out has weight 0). stop_before_collision: a plan
+    whose own boxes overlap an obstacle's likely forecast box is replaced by a stopping plan
+    where that clears it or hits later (planner.mpc.MpcPlanner._avoid_planned_collision)."""
 
     horizon_s: float = 3.0
     dt_s: float = 0.1
@@ -196,6 +207,7 @@ class MpcConfig:
     wheelbase_m: float = 5.0
     brake_decel_mps2: float = 4.0
     max_shifted_fallbacks: int = 5
+    stop_before_collision: bool = True
     limits: MpcLimits = field(default_factory=MpcLimits)
     clearance: ClearanceConfig = field(default_factory=ClearanceConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -208,6 +220,8 @@ class MpcConfig:
                f"must be an integer multiple (2..200) of dt_s={self.dt_s}; got {self.horizon_s}")
         _check(isinstance(self.max_shifted_fallbacks, int) and self.max_shifted_fallbacks >= 0,
                "max_shifted_fallbacks", f"must be an int >= 0; got {self.max_shifted_fallbacks!r}")
+        _check(isinstance(self.stop_before_collision, bool), "stop_before_collision",
+               f"must be true or false; got {self.stop_before_collision!r}")
         _check(isinstance(self.weights, Mapping), "weights", "must be a table of term = weight")
         validate_weights(dict(self.weights))
         # Freeze a private copy: a caller mutating its dict must not change this config.

@@ -16,6 +16,11 @@ psi += v sin(beta) / (L/2) dt; v += a dt. Every parameter p (reference-lane line
 target speeds, obstacle forecasts and their keep-out shapes, weights) is computed from the
 `PlanningInput` alone, by `build_problem`, never from a solver's warm start: SQP+OSQP and
 IPOPT therefore solve exactly the same NLP, and a benchmark can compare their objectives.
+Two steps after the first solve depend on that solve's plan, so there the two solvers can end
+on different plans for reasons beyond the solver: a plan that turns harder than the lateral
+limit at its own speed is re-solved with the steering box at those speeds
+(`MpcPlanner._hold_turn_limit`), and a plan through an obstacle can give way to a stopping plan
+with a higher objective (`MpcPlanner._avoid_planned_collision`).
 
 SQP (real-time-iteration style): CasADi functions generated once at construction give the
 objective gradient, the constraints and their Jacobian (and the objective's Hessian, which
@@ -134,7 +139,7 @@ class _ParamLayout:
         return {
             "u_prev": 2, "ref_xy": 2 * (n + 1), "ref_heading": n + 1, "v_target": n + 1, "v_nominal": n + 1,
             "steer_limit": n, "edge_right": n, "edge_left": n, "obs_xy": 2 * n * m, "obs_heading": n * m, "obs_axes": 2 * m,
-            "slot_weight": m, "weights": self.n_terms,
+            "obs_headway": m, "slot_weight": m, "weights": self.n_terms,
         }
 
     def slices(self) -> dict[str, slice]:
@@ -217,6 +222,7 @@ class MpcNlp:
         obs_xy = P[sl["obs_xy"]]  # (k, m, 2) row-major
         obs_head = P[sl["obs_heading"]]  # (k, m)
         obs_axes = P[sl["obs_axes"]]  # (m, 2)
+        obs_headway = P[sl["obs_headway"]]  # (m,) [s] headway on the plan's own speed
         slot_w = P[sl["slot_weight"]]
         weights = P[sl["weights"]]
 
@@ -236,14 +242,18 @@ class MpcNlp:
                 ox, oy = obs_xy[2 * idx], obs_xy[2 * idx + 1]
                 th = obs_head[idx]
                 dx, dy = Xs[0, k] - ox, Xs[1, k] - oy
-                lon = ca.cos(th) * dx + ca.sin(th) * dy
+                # The headway behind a car ahead grows with the plan's speed at this stage:
+                # its back end moves back by headway x v, i.e. the centre by half that and
+                # the long semi-axis grows by half that (obs_headway 0: a fixed keep-out).
+                stretch = 0.5 * obs_headway[j] * Xs[3, k]
+                lon = ca.cos(th) * dx + ca.sin(th) * dy + stretch
                 lat = -ca.sin(th) * dx + ca.cos(th) * dy
                 # A superellipse (exponent 4): nearly a rectangle, so in a long, headway-
                 # stretched keep-out a small lateral shift buys almost nothing and the ego
                 # slows down behind a car instead of squeezing past it (a plain ellipse made
                 # the ego drift to the road edge, measured). The 4th root keeps the measure
                 # distance-like; the 1e-12 keeps it differentiable at the centre.
-                h = ((lon / obs_axes[2 * j]) ** 4 + (lat / obs_axes[2 * j + 1]) ** 4 + 1e-12) ** 0.25
+                h = ((lon / (obs_axes[2 * j] + stretch)) ** 4 + (lat / obs_axes[2 * j + 1]) ** 4 + 1e-12) ** 0.25
                 obs.append(h + So[j, k - 1])
             edge.append(lateral[k] - Se[k - 1])
             edge.append(lateral[k] + Se[k - 1])
@@ -533,11 +543,12 @@ class MpcNlp:
         w[self.ise:] = np.maximum(0.0, np.maximum(lat - data.p[sl["edge_right"]], -data.p[sl["edge_left"]] - lat))
         return w
 
-    def tracking_guess(self, data: ProblemData, lateral_offset_m: float = 0.0) -> np.ndarray:
+    def tracking_guess(self, data: ProblemData, lateral_offset_m: float = 0.0, stop: bool = False) -> np.ndarray:
         """Inputs (N, 2) of a simple rate-limited tracker of the reference (Stanley-style
         steering, proportional speed control), ignoring obstacles: the cold-start guess.
         lateral_offset_m [m, + = right]: track a line parallel to the reference instead (the
-        escape guesses of `MpcPlanner`).
+        escape guesses of `MpcPlanner`); stop: brake to a standstill (as hard as the limits
+        and the jerk limit allow) instead of tracking the speed target.
         Zero inputs would leave a car that starts off-centre or askew far from the optimum,
         and OSQP then needs thousands of ADMM iterations for the first QP (measured)."""
         cfg, lim = self.config, self.config.limits
@@ -558,7 +569,7 @@ class MpcNlp:
             e = -s_ * (x - ref[k, 0]) + c * (y - ref[k, 1])  # + = right of the lane
             d_des = -(psi - th[k]) - math.atan(0.5 * e / (v + 1.0))  # steer back toward the lane
             d = min(max(d_des, d_prev - dd, -steer_limit[k]), d_prev + dd, steer_limit[k])
-            a_des = 0.5 * (v_tgt[k] - v)
+            a_des = lim.accel_min_mps2 if stop else 0.5 * (v_tgt[k] - v)
             a = min(max(a_des, a_prev - da, lim.accel_min_mps2, -v / dt), a_prev + da, lim.accel_max_mps2)
             U[k] = (a, d)
             b = math.atan(0.5 * math.tan(d))
@@ -881,6 +892,7 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     axes = np.ones((m, 2))
     plain_axes = np.ones((m, 2))
     slot_weight = np.zeros(m)
+    headway_on_plan = np.zeros(m)
     keys = []
     obs_by_id = {ob.obstacle_id: ob for ob in obstacles}
     centre_xy = slot_xy.copy()
@@ -902,7 +914,14 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
         w_ref = float(reference.value_at("width_m", np.array([s0]))[0])
         in_path = lat_ego < 0.5 * (ob.width + ego.width) + 0.5 or abs(lat_ref) < 0.5 * w_ref + 0.5
         headway = cl.headway_s if in_path else 0.0
-        ext_back = cl.margin_long_m + (0.0 if ego_ahead else headway * v0)
+        # The headway behind a car ahead: on the plan's speed per stage (in the NLP, through
+        # obs_headway), or on today's speed for the whole horizon. With today's speed a plan
+        # that stops behind a standing car sits inside that room for the rest of the horizon,
+        # and driving through the car paid less (measured: one lane, 15 m/s, a car standing
+        # 20-35 m ahead, every plan went through it with status ok).
+        on_plan = cl.headway_speed == "plan" and not ego_ahead
+        headway_on_plan[j] = headway if on_plan else 0.0
+        ext_back = cl.margin_long_m + (0.0 if ego_ahead or on_plan else headway * v0)
         ext_front = cl.margin_long_m + (0.5 * headway * ob.speed if ego_ahead else 0.0)
         shift = 0.5 * (ext_front - ext_back)
         centre_xy[:, j] = xy + shift * np.stack([np.cos(head), np.sin(head)], axis=-1)
@@ -931,6 +950,7 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     p[sl["obs_xy"]] = centre_xy.ravel()  # keep-out centres (headway-shifted); slot_xy: the boxes
     p[sl["obs_heading"]] = slot_head.ravel()
     p[sl["obs_axes"]] = axes.ravel()
+    p[sl["obs_headway"]] = headway_on_plan
     p[sl["slot_weight"]] = slot_weight
     p[sl["weights"]] = nlp.weights
     return ProblemData(x0=x0, u_prev=u_prev, p=p, slot_keys=tuple(keys), slot_axes=plain_axes,
@@ -1058,6 +1078,7 @@ class MpcPlanner:
             self.last_first_solve_ms = outcome.solve_time_ms
             outcome = self._escape(data, outcome)
             data, outcome = self._hold_turn_limit(data, outcome)
+            outcome = self._avoid_planned_collision(data, outcome)
             self.last_problem = data
         except Exception as exc:  # numerical trouble in CasADi/OSQP must become a fallback
             data, outcome = None, SolveOutcome(False, None, reason=f"solver exception: {exc!r}")
@@ -1135,11 +1156,72 @@ class MpcPlanner:
         tight = dataclasses.replace(data, p=p, box_speed=v_box)
         cand = self._solve(tight, nlp.project(U, tight), outcome.y)
         spent = outcome.solve_time_ms + cand.solve_time_ms
-        if cand.ok:
+        if cand.ok and self._obstacle_slack(cand.w) <= self._obstacle_slack(outcome.w) + self.ESCAPE_SLACK:
             note = "; ".join(r for r in (cand.reason, "re-solved with the steering box at the plan's speeds") if r)
             return tight, dataclasses.replace(cand, reason=note, solve_time_ms=spent)
-        note = "; ".join(r for r in (outcome.reason, f"re-solve at the plan's speeds failed ({cand.reason}): first plan kept") if r)
+        why = cand.reason if not cand.ok else "deeper into a keep-out"
+        note = "; ".join(r for r in (outcome.reason, f"re-solve at the plan's speeds failed ({why}): first plan kept") if r)
         return data, dataclasses.replace(outcome, reason=note, solve_time_ms=spent)
+
+    def _obstacle_slack(self, w: np.ndarray) -> float:
+        """The plan's deepest normalised keep-out intrusion (0: clear of every keep-out)."""
+        return float(np.max(w[self.nlp.iso: self.nlp.ise], initial=0.0))
+
+    def _avoid_planned_collision(self, data: ProblemData, outcome: SolveOutcome) -> SolveOutcome:
+        """A plan whose own boxes overlap an obstacle's likely forecast box (plain boxes, no
+        margins or headway; `_planned_hit`) is solved again from a stopping guess (full
+        braking along the reference), and a stopping plan that clears every likely box is kept
+        instead, whatever its objective: the solved one, else the guess itself (the dynamics
+        rolled out within every bound and rate limit, so a plan in its own right).
+
+        Why: the keep-outs are soft, and a plan that stops behind a standing car inside its
+        headway room (headway x today's speed, behind the car, for the whole horizon) pays
+        more slack than one that drives through the car in a few stages: on one lane at
+        15 m/s, a car standing 20-35 m ahead, every plan drove through it with status ok,
+        also at 35 m where a stop fits (measured). Only frames whose plan hits something pay
+        the extra solve. Where no stopping plan clears (too close to stop), the first plan is
+        kept and the reason says so: preferring a stop that merely hits later was tried, and
+        at the junctions it stopped `full` in the crossing traffic's path (off-road endings
+        5 -> 8 of 80, seeds 0-9)."""
+        if not outcome.ok or not self.config.stop_before_collision:
+            return outcome
+        hit = self._planned_hit(self.nlp.unpack(outcome.w)[0], data)
+        if hit is None:
+            return outcome
+        nlp = self.nlp
+        w_stop, f_stop = nlp.project_eval(nlp.tracking_guess(data, stop=True), data)
+        cand = self._solve(data, w_stop, None)
+        spent = outcome.solve_time_ms + cand.solve_time_ms
+        if not (cand.ok and self._planned_hit(nlp.unpack(cand.w)[0], data) is None):
+            # From the stopping guess the solver can slide back to driving through.
+            if self._planned_hit(nlp.unpack(w_stop)[0], data) is not None:
+                note = f"plan hits obstacle {hit[0]} at {hit[1] * self.config.dt_s:.1f} s: no stopping plan clears it"
+                return dataclasses.replace(outcome, reason="; ".join(r for r in (outcome.reason, note) if r), solve_time_ms=spent)
+            cand = SolveOutcome(True, w_stop, f_stop, nlp.violation(w_stop, data), cand.iterations, cand.solve_time_ms,
+                                "the stopping guess, not solved")
+        note = f"plan through obstacle {hit[0]} replaced by a stopping plan"
+        return dataclasses.replace(cand, reason="; ".join(r for r in (cand.reason, note) if r), solve_time_ms=spent)
+
+    def _planned_hit(self, X: np.ndarray, data: ProblemData, *, likely_only: bool = True) -> tuple[int, int] | None:
+        """(obstacle id, stage k >= 1) of the earliest planned position X[k] (X: (N+1, >= 2)
+        states from now) inside an obstacle's forecast box (plain semi-axes, the NLP's
+        superellipse), or None. likely_only: only forecasts with probability >=
+        YIELD_MIN_MODE_PROBABILITY, and every obstacle's first."""
+        n = min(self.nlp.n, X.shape[0] - 1)
+        weights = data.p[self.nlp.param_slices["slot_weight"]]
+        pos = X[1:n + 1, :2]
+        first: tuple[int, int] | None = None
+        for j, (oid, fidx) in enumerate(data.slot_keys):
+            if likely_only and fidx > 0 and weights[j] < YIELD_MIN_MODE_PROBABILITY:
+                continue
+            xy, head = data.slot_xy[:n, j], data.slot_heading[:n, j]
+            d = pos - xy
+            lon = np.cos(head) * d[:, 0] + np.sin(head) * d[:, 1]
+            lat = -np.sin(head) * d[:, 0] + np.cos(head) * d[:, 1]
+            inside = np.flatnonzero((lon / data.slot_axes[j, 0]) ** 4 + (lat / data.slot_axes[j, 1]) ** 4 < 1.0)
+            if inside.size and (first is None or inside[0] + 1 < first[1]):
+                first = (oid, int(inside[0]) + 1)
+        return first
 
     # Steering [rad] a plan may exceed its box at its own speed by before it is re-solved (the
     # QP's bounds hold to OSQP's tolerance, not exactly).
@@ -1408,12 +1490,7 @@ class MpcPlanner:
             return False, "too short"
         if math.hypot(traj.x[0] - ego.x, traj.y[0] - ego.y) > 2.0 or abs(traj.speed[0] - ego.speed) > 2.0:
             return False, "too far from the ego state"
-        n = min(self.nlp.n, traj.t_s.size - 1)
-        for j, key in enumerate(data.slot_keys):
-            xy, head = data.slot_xy[:n, j], data.slot_heading[:n, j]
-            d = np.stack([traj.x[1:n + 1], traj.y[1:n + 1]], axis=-1) - xy
-            lon = np.cos(head) * d[:, 0] + np.sin(head) * d[:, 1]
-            lat = -np.sin(head) * d[:, 0] + np.cos(head) * d[:, 1]
-            if np.any((lon / data.slot_axes[j, 0]) ** 4 + (lat / data.slot_axes[j, 1]) ** 4 < 1.0):
-                return False, f"hits obstacle {key[0]}"
+        hit = self._planned_hit(np.column_stack([traj.x, traj.y]), data, likely_only=False)
+        if hit is not None:
+            return False, f"hits obstacle {hit[0]}"
         return True, ""

@@ -171,7 +171,8 @@ def test_gru_with_constant_hidden_equals_grucell_and_follows_parameter_changes()
         assert torch.allclose(got, gru(x, h.expand(5, 8)), atol=1e-6)
 
 
-def test_paired_flow_inference_equals_the_two_modules_and_follows_parameter_changes():
+@pytest.mark.parametrize("batch", [1, 2])
+def test_paired_flow_inference_equals_the_two_modules_and_follows_parameter_changes(batch):
     from perception.flow import paired_flow_inference
 
     torch.manual_seed(0)
@@ -181,8 +182,8 @@ def test_paired_flow_inference_equals_the_two_modules_and_follows_parameter_chan
     with torch.no_grad():
         for p in [*spatial.parameters(), *temporal.parameters()]:
             p.normal_(0.0, 0.3)  # non-trivial embeddings, norms and biases everywhere
-    tokens, prev_tokens = torch.randn(1, L, 2, Kh, R, C), torch.randn(1, L, 2 * Kh, R, C)
-    prev_first = torch.randn(1, L, 2, R, C)
+    tokens, prev_tokens = torch.randn(batch, L, 2, Kh, R, C), torch.randn(batch, L, 2 * Kh, R, C)
+    prev_first = torch.randn(batch, L, 2, R, C)
     with torch.no_grad():
         for t in (1, 2, 5):  # 5: past the last query set, as TemporalFlow.step clamps it
             s_new, t_new = paired_flow_inference(spatial, temporal, tokens, prev_first, prev_tokens, t)

@@ -452,6 +452,68 @@ def test_an_escape_plan_may_not_leave_the_road_further_than_the_plan_it_replaces
     assert np.max(np.abs(res_free.trajectory.y)) > 1.0 + ruled.ESCAPE_EDGE_TOLERANCE_M / 2
 
 
+def _standing_car_on_one_lane(gap_m: float):
+    car = constant_velocity_obstacle(3, gap_m, 0.0, 0.0)
+    return lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (car,), straight_lanes(1), CommandKind.KEEP_LANE)
+
+
+def _overlaps_standing_car(traj, gap_m: float) -> bool:
+    return any(boxes_overlap((traj.x[k], traj.y[k], traj.heading[k], 5.0, 2.0), (gap_m, 0.0, 0.0, 5.0, 2.0))
+               for k in range(traj.t_s.size))
+
+
+def _planner(**changes) -> MpcPlanner:
+    cfg = MpcConfig()
+    clearance = changes.pop("clearance", None)
+    if clearance:
+        cfg = dataclasses.replace(cfg, clearance=dataclasses.replace(cfg.clearance, **clearance))
+    return MpcPlanner(make_config(dataclasses.replace(cfg, **changes), time_budget_ms=1e4))
+
+
+def test_a_plan_through_a_standing_car_is_replaced_by_a_stopping_plan():
+    """One lane, 15 m/s, a car standing 35 m ahead (a stop fits: about 26 m with the jerk
+    limit). The soft keep-out, stretched by the headway at today's speed, made driving through
+    the car cheaper than stopping inside its headway room: the plan went through it with status
+    ok. The guard replaces it with a stopping plan that clears the car."""
+    inp = _standing_car_on_one_lane(35.0)
+    unguarded = _planner(stop_before_collision=False).plan(inp)
+    assert unguarded.status is PlanStatus.OK and _overlaps_standing_car(unguarded.trajectory, 35.0)  # the defect
+    guarded = _planner().plan(inp)
+    assert guarded.status is PlanStatus.OK, guarded.stats.reason
+    assert "plan through obstacle 3 replaced by a stopping plan" in guarded.stats.reason
+    assert not _overlaps_standing_car(guarded.trajectory, 35.0)
+    assert guarded.trajectory.speed[-1] < 2.0 and np.all(guarded.trajectory.speed >= -1e-9)
+
+
+def test_no_stopping_plan_clears_a_car_too_close_to_stop_for():
+    """25 m: no stop fits, so the first plan is kept and the reason says so."""
+    res = _planner().plan(_standing_car_on_one_lane(25.0))
+    assert res.status is PlanStatus.OK
+    assert "plan hits obstacle 3" in res.stats.reason and "no stopping plan clears it" in res.stats.reason
+
+
+def test_a_headway_on_the_plans_own_speed_lets_the_plan_stop_behind_a_standing_car():
+    """clearance.headway_speed = "plan": the headway room behind the car shrinks as the plan
+    slows, so stopping is the cheaper plan without the guard (35 m, as above)."""
+    res = _planner(stop_before_collision=False, clearance={"headway_speed": "plan"}).plan(_standing_car_on_one_lane(35.0))
+    assert res.status is PlanStatus.OK, res.stats.reason
+    assert not _overlaps_standing_car(res.trajectory, 35.0)
+    assert res.trajectory.speed[-1] < 3.0
+
+
+@pytest.mark.parametrize("key, value", [("headway_speed", "planned"), ("headway_speed", 1.0)])
+def test_bad_headway_speed_is_rejected(key, value):
+    from planner.config import ClearanceConfig
+
+    with pytest.raises(ValueError, match="headway_speed"):
+        ClearanceConfig(**{key: value})
+
+
+def test_stop_before_collision_must_be_a_bool():
+    with pytest.raises(ValueError, match="stop_before_collision"):
+        MpcConfig(stop_before_collision="yes")
+
+
 def test_an_empty_forecast_falls_back_to_constant_velocity_in_the_yield_check(sqp_planner):
     from planner.types import Forecast, Obstacle
 
