@@ -199,7 +199,7 @@ class MpcConfig:
     solver, and weights: cost term -> weight (every name must be registered in
     planner.costs.COST_TERMS; a term left out has weight 0). stop_before_collision: a plan
     whose own boxes overlap an obstacle's likely forecast box is replaced by a stopping plan
-    where that clears it or hits later (planner.mpc.MpcPlanner._avoid_planned_collision)."""
+    where one clears every such box (planner.mpc.MpcPlanner._avoid_planned_collision)."""
 
     horizon_s: float = 3.0
     dt_s: float = 0.1

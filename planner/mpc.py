@@ -1139,8 +1139,9 @@ class MpcPlanner:
         plan that keeps a higher speed (it starts faster than its target, or stays above a
         lowered follow speed) gets a box that is too wide for it (review probes: 9.7-10.0 m/s^2
         against 8). The second solve takes the box at max(box speed, plan speed) per stage and
-        starts from the first plan; its own plan is kept if it solves (a still faster plan is
-        left to the controller's cap at the current speed), else the first one is, with a note.
+        starts from the first plan; its own plan is kept if it solves and runs no deeper into a
+        keep-out than the first (by ESCAPE_SLACK; a still faster plan is left to the
+        controller's cap at the current speed), else the first one is, with a note.
         Returns the problem the kept plan solves and its outcome (solve time: both solves)."""
         nlp, cfg = self.nlp, self.config
         if not outcome.ok or data.box_speed is None or not np.isfinite(cfg.limits.lateral_accel_max_mps2):
@@ -1206,7 +1207,14 @@ class MpcPlanner:
         """(obstacle id, stage k >= 1) of the earliest planned position X[k] (X: (N+1, >= 2)
         states from now) inside an obstacle's forecast box (plain semi-axes, the NLP's
         superellipse), or None. likely_only: only forecasts with probability >=
-        YIELD_MIN_MODE_PROBABILITY, and every obstacle's first."""
+        YIELD_MIN_MODE_PROBABILITY, and every obstacle's first.
+
+        The box is the keep-out's shape without margins: both cars' half-lengths along the
+        obstacle's heading, their half-widths across it. That is the Minkowski sum only for
+        cars pointing the same way; for a car crossing at 90 degrees it is too short across
+        (2.4 m where the cars reach 3.5 m) and too long along (found in review). So a stopping
+        plan "clear" of a crossing car can still touch it; an exact oriented-box test per
+        stage would fix that and is left for later."""
         n = min(self.nlp.n, X.shape[0] - 1)
         weights = data.p[self.nlp.param_slices["slot_weight"]]
         pos = X[1:n + 1, :2]

@@ -501,6 +501,27 @@ def test_a_headway_on_the_plans_own_speed_lets_the_plan_stop_behind_a_standing_c
     assert res.trajectory.speed[-1] < 3.0
 
 
+def test_only_likely_forecasts_count_as_a_planned_hit():
+    """The guard's check: a car 40 m ahead whose likely mode (0.9) drives away at 20 m/s and
+    whose unlikely one (0.1) stands still. A straight 15 m/s line runs into the standing mode's
+    box only: no hit for the guard, a hit when every slot counts (the shifted-plan check)."""
+    from planner.types import Forecast, Obstacle
+
+    n = 30
+    t = 0.1 * np.arange(1, n + 1)
+    away = Forecast(np.column_stack([40.0 + 20.0 * t, np.zeros(n)]), np.zeros(n), 0.9)
+    standing = Forecast(np.tile([40.0, 0.0], (n, 1)), np.zeros(n), 0.1)
+    car = Obstacle(5, 40.0, 0.0, 0.0, 5.0, 2.0, 20.0, 0.0, (away, standing))
+    planner = _planner()
+    planner.plan(lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (car,), straight_lanes(1), CommandKind.KEEP_LANE))
+    data = planner.last_problem
+    assert {key for key in data.slot_keys} == {(5, 0), (5, 1)}
+    line = np.column_stack([15.0 * np.concatenate([[0.0], t]), np.zeros(n + 1)])
+    assert planner._planned_hit(line, data) is None
+    oid, stage = planner._planned_hit(line, data, likely_only=False)
+    assert oid == 5 and 0.1 * stage == pytest.approx(40.0 / 15.0 - 5.0 * 2 ** 0.25 / 15.0, abs=0.15)
+
+
 @pytest.mark.parametrize("key, value", [("headway_speed", "planned"), ("headway_speed", 1.0)])
 def test_bad_headway_speed_is_rejected(key, value):
     from planner.config import ClearanceConfig
