@@ -55,10 +55,15 @@ def gru_constant_hidden(owner: nn.Module, gru: nn.GRUCell, x: torch.Tensor, key:
     rows, h_n, h, w_t = cached_on_parameters(
         owner, ("gru", key, x.shape[0]), lambda: tuple(params) + (gru.weight_ih, gru.bias_ih, gru.weight_hh, gru.bias_hh),
         build)
-    gi = torch.addmm(rows, x, w_t)
-    r, z = torch.sigmoid(gi[:, : 2 * C]).chunk(2, dim=1)
-    n = torch.tanh(torch.addcmul(gi[:, 2 * C:], r, h_n))
-    return torch.lerp(n, h, z)
+    return _gru_gates(torch.addmm(rows, x, w_t), h_n, h)
+
+
+def _gru_gates(gi: torch.Tensor, h_n: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """nn.GRUCell's output from gi = W_i x + b_i + [W_h{r,z} h + b_h{r,z}, 0] (..., 3C), the
+    hidden state's n half h_n = W_hn h + b_hn (..., C) and h (..., C)."""
+    C = h.shape[-1]
+    r, z = torch.sigmoid(gi[..., : 2 * C]).chunk(2, dim=-1)
+    return torch.lerp(torch.tanh(torch.addcmul(gi[..., 2 * C:], r, h_n)), h, z)
 
 
 class LatentHead(nn.Module):
@@ -238,9 +243,7 @@ def paired_flow_inference(spatial: SpatialFlow, temporal: TemporalFlow, tokens: 
     (rows, h_n, hid, w_ih, gamma_q, beta_q, gamma_kv, beta_kv, w_q, b_q, w_kv, b_kv, w_out, b_out) = cached_on_parameters(
         spatial, ("paired", id(temporal), t, B, L, Kh, R), params, build)
     # GRU cells (nn.GRUCell's formula, the hidden half precomputed: see gru_constant_hidden).
-    gi = torch.baddbmm(rows, x, w_ih)
-    r, z = torch.sigmoid(gi[..., : 2 * C]).chunk(2, dim=-1)
-    q_hat = torch.lerp(torch.tanh(torch.addcmul(gi[..., 2 * C:], r, h_n)), hid, z)  # transition states (2, S, C)
+    q_hat = _gru_gates(torch.baddbmm(rows, x, w_ih), h_n, hid)  # transition states (2, S, C)
     # Pre-norm cross-attention, q = the GRU input, kv = the transition state.
     eps = spatial.cross.norm_q.eps
     qn = torch.addcmul(beta_q, F.layer_norm(x, (C,), eps=eps), gamma_q)

@@ -331,8 +331,8 @@ class LocalAggregation(nn.Module):
             halves_of_ring = torch.where(ring_unit < Kh, Kh - 1 - ring_unit, ring_unit)  # [L_{Kh-1}..L_0, R_0..]
             col = (ring_unit[:, None] * P - (self.n // 2) * P + torch.arange(self.n * P)[None]) % (U * P)
             window = (halves_of_ring[col // P] * P + col % P).reshape(-1)
-            to_halves = torch.cat([Kh - 1 - torch.arange(Kh), Kh + torch.arange(Kh)])
-            cache[key] = (window, to_halves)
+            # Reversing the left half is its own inverse: the same permutation maps back.
+            cache[key] = (window, halves_of_ring)
         return cache[key]
 
 

@@ -29,8 +29,8 @@ class ControllerConfig:
     steer_max_rad: float = float(np.pi / 4)
     lateral_accel_max_mps2: float = 8.0
     # [rad/s] how fast the command may move from the steering applied last frame (inf: no
-    # limit, the default). Off by default: measured on `full`, highway-dense seeds 0-9 only
-    # (README, "Now").
+    # limit, the default). Off by default: measured on `full`, highway-dense seeds 0-9 and
+    # then all scenarios of seeds 0-9 (README, "One stop ago").
     steer_rate_max_radps: float = float("inf")
 
     def __post_init__(self) -> None:
