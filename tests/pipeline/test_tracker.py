@@ -59,8 +59,28 @@ def test_coast_by_hits_lets_a_short_track_die_first():
 
 def test_heading_wraps_around_pi():
     frames = [[_det(0.0, 0.0, vx=-10.0, yaw=np.pi - 0.05 if k % 2 else -np.pi + 0.05)] for k in range(6)]
-    _, state, _ = _run(frames)
+    _, state, _ = _run(frames, TrackerConfig(heading_from_velocity_mps=float("inf")))  # the yaw smoothing alone
     assert abs(abs(state.tracks[0].yaw) - np.pi) < 0.1
+
+
+def test_a_moving_track_heads_along_its_velocity_a_standing_one_keeps_the_yaw():
+    # A car driving along -y at 10 m/s whose detections read a yaw 2.3 rad off (the detector's
+    # failure that made the MPC yield to a car in the ego's own lane).
+    moving = [[_det(0.0, -1.0 * k, vx=0.0, vy=-10.0, yaw=-np.pi / 2 + 2.3)] for k in range(6)]
+    _, state, _ = _run(moving)
+    assert abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
+    _, state, _ = _run(moving, TrackerConfig(heading_from_velocity_mps=float("inf")))
+    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05  # off: the detections' yaw
+    # Standing still: the velocity has no direction to give, the detections' yaw stays.
+    standing = [[_det(5.0, 5.0, vx=0.0, vy=0.0, yaw=0.7)] for _ in range(6)]
+    _, state, _ = _run(standing)
+    assert abs(state.tracks[0].yaw - 0.7) < 1e-6
+    # Near the threshold, heading across the wrap: a car driving along -x (yaw pi).
+    backwards = [[_det(-1.0 * k, 0.0, vx=-10.0, vy=0.0, yaw=0.0)] for k in range(6)]
+    _, state, _ = _run(backwards)
+    assert abs(abs(state.tracks[0].yaw) - np.pi) < 0.05
+    with pytest.raises(ValueError, match="heading_from_velocity_mps"):
+        TrackerConfig(heading_from_velocity_mps=float("nan"))
 
 
 def test_faults_nan_and_duplicates_do_not_break_the_tracker():
