@@ -133,17 +133,19 @@ class TrackerConfig:
     # and the car was reborn twice within a second, each time with the detector's velocity again
     # (measured, highway-dense seed 4), so the velocity the positions had taught the track was lost.
     recover_gate_m: float = 0.0
-    # [m/s] A matched track at least this fast (velocity known) reports its Kalman velocity's
-    # direction as its heading, not the detections' smoothed yaw (inf: always the yaw). Why:
-    # the detector's yaw is poor off the highway, and the planner reads the heading (which side
-    # of a car its headway goes on, whether a car crosses the ego's lane). Against the truth,
-    # `full`'s obstacles within 50 m over eight replayed episodes, median error and share off by
-    # more than 0.5 rad: at >= 6 m/s yaw 0.07 rad / 7.8 %, velocity 0.001 / 2.5 % (roundabout:
-    # yaw 2.2 rad / 90 %, velocity 0.17 / 20 %); at 1-3 m/s yaw 1.07 / 72 %, velocity 0.28 / 41 %;
-    # below 1 m/s the yaw is the better one (0.38 against 0.99). A car 5 m ahead in the target
-    # lane, its yaw read 2.3 rad off, made the MPC yield to it as crossing traffic, and the ego
-    # swerved across the lanes into a car from behind (highway-dense seed 19).
+    # A matched track at least heading_from_velocity_mps [m/s] fast (inf: never), and faster than
+    # heading_velocity_sigmas standard deviations of its velocity estimate, reports its Kalman
+    # velocity's direction as its heading instead of the detections' smoothed yaw. Why: the
+    # detector's yaw is poor off the highway, and the planner reads the heading (which side of a
+    # car its headway goes on, whether a car crosses the ego's lane). `full`'s tracks within 50 m
+    # of the ego against the truth, eleven replayed episodes, median error / share off by more
+    # than 0.5 rad: roundabout yaw 1.83 rad / 93 %, velocity 0.25 / 31 % (0.16 / 16 % with the
+    # 2-sigma condition); highway-dense yaw 0.07 / 9 %, velocity 0.00 / 1 %; below 1 m/s both are
+    # poor (yaw 1.10 / 84 %, velocity 0.58 / 63 %). A car 5 m ahead in the target lane, its yaw
+    # read 2.3 rad off, made the MPC yield to it as crossing traffic, and the ego swerved across
+    # the lanes into a car from behind (highway-dense seed 19).
     heading_from_velocity_mps: float = 1.0
+    heading_velocity_sigmas: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
@@ -151,6 +153,8 @@ class TrackerConfig:
                 raise ValueError(f"tracker.{name} must be > 0")
         if not (self.heading_from_velocity_mps >= 0):  # inf allowed: off
             raise ValueError("tracker.heading_from_velocity_mps must be >= 0 (inf: off)")
+        if not (np.isfinite(self.heading_velocity_sigmas) and self.heading_velocity_sigmas >= 0):
+            raise ValueError("tracker.heading_velocity_sigmas must be finite and >= 0")
         if not (np.isfinite(self.recover_gate_m) and self.recover_gate_m >= 0):
             raise ValueError("tracker.recover_gate_m must be finite and >= 0")
         if self.min_hits < 1 or self.max_age < 0:
@@ -264,7 +268,8 @@ class Tracker:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             velocity_known = tr.velocity_known or d.velocity_known
             yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
-            if velocity_known and math.hypot(x[2], x[3]) >= cfg.heading_from_velocity_mps:
+            speed, speed_std = math.hypot(x[2], x[3]), math.sqrt(max(P[2, 2], P[3, 3]))
+            if velocity_known and speed >= max(cfg.heading_from_velocity_mps, cfg.heading_velocity_sigmas * speed_std):
                 yaw = math.atan2(x[3], x[2])
             a = cfg.size_smoothing
             hits = tr.hits + 1

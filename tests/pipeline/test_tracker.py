@@ -79,8 +79,17 @@ def test_a_moving_track_heads_along_its_velocity_a_standing_one_keeps_the_yaw():
     backwards = [[_det(-1.0 * k, 0.0, vx=-10.0, vy=0.0, yaw=0.0)] for k in range(6)]
     _, state, _ = _run(backwards)
     assert abs(abs(state.tracks[0].yaw) - np.pi) < 0.05
+    # A slow car's velocity not yet known well (a birth's wide prior, 2.8 m/s std after two
+    # frames, against 4 m/s): the yaw stays until it is (1.8 m/s std after four frames).
+    slow = [[_det(0.0, -0.4 * k, vx=0.0, vy=-4.0, yaw=-np.pi / 2 + 2.3)] for k in range(6)]
+    _, state, _ = _run(slow[:2])
+    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05
+    _, state, _ = _run(slow[:4])
+    assert abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
     with pytest.raises(ValueError, match="heading_from_velocity_mps"):
         TrackerConfig(heading_from_velocity_mps=float("nan"))
+    with pytest.raises(ValueError, match="heading_velocity_sigmas"):
+        TrackerConfig(heading_velocity_sigmas=-1.0)
 
 
 def test_faults_nan_and_duplicates_do_not_break_the_tracker():
