@@ -56,7 +56,7 @@ class ModelConfig:
     # (every 15 m with 7 rows); p > 1 packs the rows near the ego. A car 5 m from every anchor
     # projects onto a different part of the images when it is near, so near rows matter most
     # for the keypoint sampling -- and near cars are the ones the planner must place right.
-    # Measured (p = 1.5, data/percep, 3,600 steps, held-out mAP; README "Anchor rows packed"):
+    # Measured (p = 1.5, data/percep, 3,600 steps, held-out mAP; docs/history.md, "Anchor rows packed"):
     # FlowAD 0.107 / 0.269 at seeds 0 / 1 (even: 0.249 / 0.230), baseline 0.268 at seed 0 (even:
     # 0.138 / 0.236). Seed 1 finds more cars within 10 m (recall 0.76 vs 0.59) but `full` on it
     # collided more in closed loop (0.150 vs 0.100, 80 episodes), so even stays.

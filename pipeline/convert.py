@@ -130,6 +130,10 @@ def lane_context(obs: Observation, ahead_m: float, behind_m: float):
     road: RoadMap = obs.road
     ego = obs.ego
     current = ego.lane_index if ego.lane_index is not None else road.closest_lane(ego.position, ego.heading)
+    if road.heading_offset(current, ego.position, ego.heading) >= 0.5 * np.pi:
+        # A lane running against the ego is never the one it drives in (its path would run
+        # backwards from the ego): the closest lane that runs its way instead.
+        current = road.closest_lane_along(ego.position, ego.heading) or current
     route = obs.command.route
     current = _on_route_lane(road, route, current, ego)
     feasible = all(road.has_lane(lane) for lane in route[:1])

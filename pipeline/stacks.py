@@ -77,7 +77,7 @@ class PerceptionStackConfig:
     # crashed episodes of 80 on seeds 0-9 (highway-dense 4 -> 1), both with the first frame's
     # velocities untrusted (results/full_f0_s0, results/full_f0_anch_s0); seeds 10-29 were
     # kept out of the choice. On the final code: 6 on seeds 0-9, 14 of 160 on seeds 10-29
-    # against 18 before (README, "Two stops ago").
+    # against 18 before (docs/history.md, stop 19).
     forecast_source: str = "anchored"
     # Added to every perceived obstacle's length / width before planning [m]: room for the
     # perception's position error, which the MPC's margins (tuned on ground truth) do not have

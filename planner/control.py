@@ -30,7 +30,7 @@ class ControllerConfig:
     lateral_accel_max_mps2: float = 8.0
     # [rad/s] how fast the command may move from the steering applied last frame (inf: no
     # limit, the default). Off by default: measured on `full`, highway-dense seeds 0-9 and
-    # then all scenarios of seeds 0-9 (README, "One stop ago").
+    # then all scenarios of seeds 0-9 (docs/history.md, stop 20).
     steer_rate_max_radps: float = float("inf")
 
     def __post_init__(self) -> None:

@@ -90,6 +90,31 @@ class RoadMap:
     def closest_lane(self, xy: np.ndarray, heading: float | None = None) -> LaneIndex:
         return self.network.get_closest_lane_index(np.asarray(xy, dtype=float), heading)
 
+    def heading_offset(self, index: LaneIndex, xy: np.ndarray, heading: float) -> float:
+        """|heading - the lane's heading| [rad] in [0, pi], the lane's heading taken where xy
+        projects onto it (clipped to its ends)."""
+        lane = self.lane(index)
+        s, _ = lane.local_coordinates(np.asarray(xy, dtype=float))
+        return abs(_wrap(heading - lane.heading_at(min(max(s, 0.0), lane.length))))
+
+    def closest_lane_along(self, xy: np.ndarray, heading: float, max_heading_offset: float = 0.5 * np.pi) -> LaneIndex | None:
+        """The closest lane (lateral distance plus the distance beyond its ends) among those
+        whose heading at xy is within max_heading_offset [rad] of `heading`, or None.
+
+        Why: highway-env's own closest lane weighs the heading lightly, so an ego that cut a
+        left turn short was put on a junction lane running the other way (2.8 rad off), and the
+        reference then ran backwards from the ego (measured, `mpc-gt` intersection-left seed 5)."""
+        xy = np.asarray(xy, dtype=float)
+        best, best_d = None, np.inf
+        for a, to_dict in self.network.graph.items():
+            for b, lanes in to_dict.items():
+                for i, lane in enumerate(lanes):
+                    s, r = lane.local_coordinates(xy)
+                    d = abs(r) + max(s - lane.length, 0.0) + max(-s, 0.0)
+                    if d < best_d and self.heading_offset((a, b, i), xy, heading) < max_heading_offset:
+                        best, best_d = (a, b, i), d
+        return best
+
     def is_on_road(self, xy: np.ndarray) -> bool:
         """Whether a point lies on any lane (forbidden lanes included: they are drivable)."""
         xy = np.asarray(xy, dtype=float)

@@ -51,3 +51,33 @@ def test_on_a_straight_lane_the_forecast_is_constant_velocity():
     for car in (_car(100.0, 4.0, 0.0, 20.0, None), _car(100.0, 4.0, 0.0, 0.0, ("0", "1", 1)), _car(100.0, 4.0, np.pi, 20.0, ("0", "1", 1))):
         np.testing.assert_allclose(lane_following_obstacle(car, road, 3.0, 0.1).forecasts[0].positions,
                                    constant_velocity_obstacle(car, 3.0, 0.1).forecasts[0].positions, atol=1e-9)
+
+
+def _two_way_road() -> RoadMap:
+    """Two 200 m lanes side by side: a -> b eastbound at y = 0, b -> a westbound at y = -4."""
+    from highway_env.road.lane import StraightLane
+
+    net = RoadNetwork()
+    net.add_lane("a", "b", StraightLane([0.0, 0.0], [200.0, 0.0]))
+    net.add_lane("b", "a", StraightLane([200.0, -4.0], [0.0, -4.0]))
+    return RoadMap(net)
+
+
+def test_a_lane_running_against_the_ego_is_never_its_current_lane():
+    from pipeline.convert import lane_context
+    from sims.types import Command, CommandKind, Observation
+
+    road = _two_way_road()
+    # Eastbound, 3.8 m left of the eastbound lane's centre (beyond the route-lane search of
+    # `_on_route_lane`): on the westbound lane, which is what the simulator names (as
+    # highway-env did for an ego that cut a left turn short, `mpc-gt` intersection-left seed 5).
+    ego = _car(100.0, -3.8, 0.0, 10.0, ("b", "a", 0))
+    assert road.heading_offset(("b", "a", 0), ego.position, ego.heading) > 3.1
+    assert road.closest_lane_along(ego.position, ego.heading) == ("a", "b", 0)
+    assert road.closest_lane_along(ego.position, np.pi) == ("b", "a", 0)
+    obs = Observation(0, 0.0, 0.1, ego, (), Command(CommandKind.KEEP_LANE, 0, (("a", "b", 0),)), road)
+    reference, current, *_ = lane_context(obs, 50.0, 10.0)
+    for path in (reference, current):
+        s, lateral, _ = path.project(ego.position)
+        ahead = path.points[-1] - ego.position
+        assert ahead[0] > 40.0 and abs(lateral) < 4.0  # runs eastbound, ahead of the ego
