@@ -118,7 +118,7 @@ def _on_route_lane(road: RoadMap, route, current, ego: VehicleState):
             continue
         lane = road.lane(lane_idx)
         s, r = lane.local_coordinates(ego.position)
-        dh = abs((lane.heading_at(min(max(s, 0.0), lane.length)) - ego.heading + np.pi) % (2 * np.pi) - np.pi)
+        dh = road.heading_offset(lane_idx, ego.position, ego.heading)
         # A little past either end counts: between a junction's lanes the ego is on neither.
         if -5.0 <= s <= lane.length + 5.0 and abs(r) <= 0.5 * lane.width_at(0.0) + 1.5 and dh < 0.8 and abs(r) < best_r:
             best, best_r = lane_idx, abs(r)
@@ -132,7 +132,8 @@ def lane_context(obs: Observation, ahead_m: float, behind_m: float):
     current = ego.lane_index if ego.lane_index is not None else road.closest_lane(ego.position, ego.heading)
     if road.heading_offset(current, ego.position, ego.heading) >= 0.5 * np.pi:
         # A lane running against the ego is never the one it drives in (its path would run
-        # backwards from the ego): the closest lane that runs its way instead.
+        # backwards from the ego): the closest lane that runs its way instead, if the map has
+        # one (a lane index is a non-empty tuple, so `or` falls back only on None).
         current = road.closest_lane_along(ego.position, ego.heading) or current
     route = obs.command.route
     current = _on_route_lane(road, route, current, ego)

@@ -10,7 +10,6 @@ the report says what happened.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -143,7 +142,9 @@ class TrackerConfig:
     # 2-sigma condition); highway-dense yaw 0.07 / 9 %, velocity 0.00 / 1 %; below 1 m/s both are
     # poor (yaw 1.10 / 84 %, velocity 0.58 / 63 %). A car 5 m ahead in the target lane, its yaw
     # read 2.3 rad off, made the MPC yield to it as crossing traffic, and the ego swerved across
-    # the lanes into a car from behind (highway-dense seed 19).
+    # the lanes into a car from behind (highway-dense seed 19). The yaw so taken is also what the
+    # smoothing goes on from: a car slowing below the tests drifts back to the detector's yaw
+    # within a few frames (left so: a stopped car's heading is the open case).
     heading_from_velocity_mps: float = 1.0
     heading_velocity_sigmas: float = 2.0
 
@@ -186,6 +187,13 @@ class TrackerReport:
 class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
+
+    def _heading_known(self, x: np.ndarray, P: np.ndarray) -> bool:
+        """Whether the velocity of state x (4,) with covariance P (4, 4) gives the car's heading:
+        fast enough by both of the config's tests (and moving at all: atan2(0, 0) is no heading)."""
+        cfg = self.config
+        speed, speed_std = math.hypot(x[2], x[3]), math.sqrt(max(P[2, 2], P[3, 3]))
+        return speed > 0.0 and speed >= cfg.heading_from_velocity_mps and speed >= cfg.heading_velocity_sigmas * speed_std
 
     # ---- Kalman model -------------------------------------------------------------------------
     def _F(self, dt: float) -> np.ndarray:
@@ -268,8 +276,7 @@ class Tracker:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             velocity_known = tr.velocity_known or d.velocity_known
             yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
-            speed, speed_std = math.hypot(x[2], x[3]), math.sqrt(max(P[2, 2], P[3, 3]))
-            if velocity_known and speed >= max(cfg.heading_from_velocity_mps, cfg.heading_velocity_sigmas * speed_std):
+            if velocity_known and self._heading_known(x, P):
                 yaw = math.atan2(x[3], x[2])
             a = cfg.size_smoothing
             hits = tr.hits + 1

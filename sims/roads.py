@@ -92,7 +92,8 @@ class RoadMap:
 
     def heading_offset(self, index: LaneIndex, xy: np.ndarray, heading: float) -> float:
         """|heading - the lane's heading| [rad] in [0, pi], the lane's heading taken where xy
-        projects onto it (clipped to its ends)."""
+        projects onto it (clipped to its ends: a circular lane's heading does not go on
+        turning past them)."""
         lane = self.lane(index)
         s, _ = lane.local_coordinates(np.asarray(xy, dtype=float))
         return abs(_wrap(heading - lane.heading_at(min(max(s, 0.0), lane.length))))
@@ -103,14 +104,16 @@ class RoadMap:
 
         Why: highway-env's own closest lane weighs the heading lightly, so an ego that cut a
         left turn short was put on a junction lane running the other way (2.8 rad off), and the
-        reference then ran backwards from the ego (measured, `mpc-gt` intersection-left seed 5)."""
+        reference then ran backwards from the ego (measured, `mpc-gt` intersection-left seed 5).
+        No distance limit: a lane the ego's way, however far, is a better reference than one
+        running backwards, which the MPC cannot follow at all (in the replay that found this,
+        the route's lane was about 3-4 m away)."""
         xy = np.asarray(xy, dtype=float)
         best, best_d = None, np.inf
         for a, to_dict in self.network.graph.items():
             for b, lanes in to_dict.items():
                 for i, lane in enumerate(lanes):
-                    s, r = lane.local_coordinates(xy)
-                    d = abs(r) + max(s - lane.length, 0.0) + max(-s, 0.0)
+                    d = lane.distance(xy)  # NaN for a degenerate lane: never taken
                     if d < best_d and self.heading_offset((a, b, i), xy, heading) < max_heading_offset:
                         best, best_d = (a, b, i), d
         return best

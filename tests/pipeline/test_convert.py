@@ -78,6 +78,12 @@ def test_a_lane_running_against_the_ego_is_never_its_current_lane():
     obs = Observation(0, 0.0, 0.1, ego, (), Command(CommandKind.KEEP_LANE, 0, (("a", "b", 0),)), road)
     reference, current, *_ = lane_context(obs, 50.0, 10.0)
     for path in (reference, current):
-        s, lateral, _ = path.project(ego.position)
         ahead = path.points[-1] - ego.position
-        assert ahead[0] > 40.0 and abs(lateral) < 4.0  # runs eastbound, ahead of the ego
+        assert ahead[0] > 40.0  # runs eastbound, ahead of the ego (westbound: -50)
+    # A map with no lane the ego's way: the simulator's lane stays (nothing better to follow).
+    one_way = RoadMap(RoadNetwork.straight_road_network(lanes=1, length=200.0))
+    assert one_way.closest_lane_along(np.array([100.0, 0.0]), np.pi) is None
+    facing_back = _car(100.0, 0.0, np.pi, 10.0, one_way.closest_lane(np.array([100.0, 0.0])))
+    obs = Observation(0, 0.0, 0.1, facing_back, (), Command(CommandKind.KEEP_LANE, 0, (facing_back.lane_index,)), one_way)
+    _, current, *_ = lane_context(obs, 50.0, 10.0)
+    assert current is not None

@@ -86,6 +86,16 @@ def test_a_moving_track_heads_along_its_velocity_a_standing_one_keeps_the_yaw():
     assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05
     _, state, _ = _run(slow[:4])
     assert abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
+    # Velocities never measured (every detection from an episode's first frame): the yaw stays,
+    # however fast the positions move.
+    unmeasured = [[dataclasses.replace(d, velocity_known=False) for d in frame] for frame in moving]
+    _, state, _ = _run(unmeasured)
+    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05
+    # Coasting keeps the heading; both tests at zero still leave a standing car its yaw.
+    _, state, _ = _run(moving + [[], []])
+    assert state.tracks[0].misses == 2 and abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
+    _, state, _ = _run(standing, TrackerConfig(heading_from_velocity_mps=0.0, heading_velocity_sigmas=0.0))
+    assert abs(state.tracks[0].yaw - 0.7) < 1e-6
     with pytest.raises(ValueError, match="heading_from_velocity_mps"):
         TrackerConfig(heading_from_velocity_mps=float("nan"))
     with pytest.raises(ValueError, match="heading_velocity_sigmas"):
