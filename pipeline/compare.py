@@ -156,12 +156,13 @@ def markdown(comp: dict) -> str:
 def plot_bars(comp: dict, out: Path) -> Path:
     stacks = comp["stacks"]
     metrics = list(EPISODE_VALUES)
-    fig, axes = plt.subplots(3, 3, figsize=(12, 9))
+    # Labels are "stack (run folder)": with many runs they need room and a slant to stay legible.
+    fig, axes = plt.subplots(3, 3, figsize=(12, 9 + 0.25 * max(len(stacks) - 4, 0)))
     for ax, m in zip(axes.flat, metrics):
         means = [s["rows"]["all"][m]["mean"] or 0.0 for s in stacks]
         errs = [s["rows"]["all"][m]["ci95"] or 0.0 for s in stacks]
         ax.bar(range(len(stacks)), means, yerr=errs, capsize=4, color=[f"C{i}" for i in range(len(stacks))])
-        ax.set_xticks(range(len(stacks)), [s["stack"] for s in stacks], rotation=20, fontsize=8)
+        ax.set_xticks(range(len(stacks)), [s["stack"] for s in stacks], rotation=35, ha="right", rotation_mode="anchor", fontsize=7)
         better = "higher" if EPISODE_VALUES[m][1] else "lower"
         ax.set_title(f"{m} ({better} is better)", fontsize=9)
     fig.suptitle("All scenarios: mean with 95% confidence interval over episodes")

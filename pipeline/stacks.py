@@ -91,7 +91,7 @@ class PerceptionStackConfig:
     # while the ego is off its lane centre (changing lanes) cars are reported on a column, up to
     # half a lane from where they drive. Cars that are themselves between lanes get snapped too.
     # 2 m (half a 4 m lane: every car on the road) took `full` from 0.338 to 0.250 collisions on
-    # the 80-episode suite (1.5 m: 0.250 too, lower route completion; README).
+    # the 80-episode suite (1.5 m: 0.250 too, lower route completion; docs/history.md, "Why `full` crashes").
     lane_snap_m: float = 2.0
 
     def __post_init__(self) -> None:
