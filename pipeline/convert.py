@@ -55,17 +55,28 @@ def lane_following_obstacle(v: VehicleState, road: RoadMap, horizon_s: float, dt
     road, measured)."""
     if v.lane_index is None or v.speed < LANE_FORECAST_MIN_SPEED_MPS or not road.has_lane(v.lane_index):
         return constant_velocity_obstacle(v, horizon_s, dt_s)
-    n = int(round(horizon_s / dt_s))
-    lane = road.lane(v.lane_index)
-    s0, d0 = lane.local_coordinates(np.array([v.x, v.y]))
-    rel = float((v.heading - lane.heading_at(s0) + np.pi) % (2 * np.pi) - np.pi)
-    s_dot, d_dot = v.speed * np.cos(rel), v.speed * np.sin(rel)
-    if s_dot <= 0.0:
+    forecast = lane_following_forecast(road, v.lane_index, np.array([v.x, v.y]), v.heading, v.speed, horizon_s, dt_s)
+    if forecast is None:
         return constant_velocity_obstacle(v, horizon_s, dt_s)  # against its lane: no lane to follow
-    t = dt_s * np.arange(1, n + 1)
-    positions, lane_headings = along_lanes(road, v.lane_index, s0 + s_dot * t, d0 + d_dot * t)
-    forecast = Forecast(positions, lane_headings + rel, 1.0, dt_s)
     return Obstacle(v.vehicle_id, v.x, v.y, v.heading, v.length, v.width, v.vx, v.vy, (forecast,))
+
+
+def lane_following_forecast(road: RoadMap, lane_index, xy: np.ndarray, heading: float, speed: float,
+                            horizon_s: float, dt_s: float, probability: float = 1.0) -> Forecast | None:
+    """A car at xy (2,) [m] moving at `speed` [m/s] along `heading` [rad], forecast at constant
+    velocity in lane_index's Frenet frame (see `lane_following_obstacle`), or None when it moves
+    against the lane (no lane to follow). Used for ground truth and, with a track's perceived
+    state, by the `full` stack's "lane" forecast source."""
+    n = int(round(horizon_s / dt_s))
+    lane = road.lane(lane_index)
+    s0, d0 = lane.local_coordinates(np.asarray(xy, dtype=float))
+    rel = float((heading - lane.heading_at(s0) + np.pi) % (2 * np.pi) - np.pi)
+    s_dot, d_dot = speed * np.cos(rel), speed * np.sin(rel)
+    if s_dot <= 0.0:
+        return None
+    t = dt_s * np.arange(1, n + 1)
+    positions, lane_headings = along_lanes(road, lane_index, s0 + s_dot * t, d0 + d_dot * t)
+    return Forecast(positions, lane_headings + rel, probability, dt_s)
 
 
 def along_lanes(road: RoadMap, lane_index, s: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

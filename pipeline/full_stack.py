@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.convert import LANE_FORECAST_MIN_SPEED_MPS, lane_following_forecast
 from planner.types import Forecast, Obstacle
 from pipeline.stacks import FORECAST_SOURCES, PlannerAgent, StackConfig
 from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
@@ -92,8 +93,8 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
 
 
 def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
-                        forecast_source: str = "anchored", inflation_m: tuple[float, float] = (0.0, 0.0)
-                        ) -> tuple[Obstacle, ...]:
+                        forecast_source: str = "anchored", inflation_m: tuple[float, float] = (0.0, 0.0),
+                        road=None) -> tuple[Obstacle, ...]:
     """Tracks as planner obstacles with their most likely motion modes (renormalised), or a
     constant-velocity forecast for tracks without one. The MPC has a fixed number of forecast
     slots: six modes per car would leave room for a single car. inflation_m (long, lat) [m] is
@@ -106,20 +107,32 @@ def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int 
     `perception.heads.MotionHead`). Why "anchored": the detector reads a slow car ahead at about
     the traffic's usual speed, so its modes showed a car braking to 6 m/s driving away at
     20 m/s while the track's velocity, estimated from positions, had fallen to 13 m/s
-    (measured, highway-dense seed 4); the MPC's follow speed comes from the forecast."""
+    (measured, highway-dense seed 4); the MPC's follow speed comes from the forecast.
+    "lane": `mpc-gt`'s forecast model on the track's perceived state -- constant velocity in the
+    Frenet frame of the closest lane along the track's heading (`road`, the map), one forecast
+    with probability 1 -- and "anchored" for a track slower than 0.5 m/s, off the map or moving
+    against its lane (or with no map)."""
     if forecast_source not in FORECAST_SOURCES:
         raise ValueError(f"forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {forecast_source!r}")
     t = dt_s * np.arange(1, horizon_steps + 1)
+    horizon_s = horizon_steps * dt_s
     obstacles = []
     for tr in tracks:
         forecasts = []
-        if forecast_source != "tracker" and tr.forecasts is not None and tr.forecasts.shape[1] >= horizon_steps:
+        if forecast_source == "lane":
+            speed = float(np.hypot(*tr.velocity))
+            moving = road is not None and speed >= LANE_FORECAST_MIN_SPEED_MPS
+            lane = road.closest_lane_along(tr.position, tr.yaw) if moving else None
+            forecast = None if lane is None else lane_following_forecast(road, lane, tr.position, tr.yaw, speed, horizon_s, dt_s)
+            if forecast is not None:
+                forecasts.append(forecast)
+        if not forecasts and forecast_source != "tracker" and tr.forecasts is not None and tr.forecasts.shape[1] >= horizon_steps:
             probs = tr.forecast_probs if tr.forecast_probs is not None else np.full(len(tr.forecasts), 1.0 / len(tr.forecasts))
             order = [k for k in np.argsort(-probs)[:max_modes] if probs[k] >= min_probability] or [int(np.argmax(probs))]
             total = float(sum(probs[k] for k in order))
             for k in order:
                 pts = tr.forecasts[k, :horizon_steps]
-                if forecast_source == "anchored" and tr.forecast_origin is not None:
+                if forecast_source in ("anchored", "lane") and tr.forecast_origin is not None:
                     o = tr.forecast_origin
                     pts = pts - (o[:2] + t[:, None] * o[2:]) + (tr.position + t[:, None] * tr.velocity)
                 d = np.diff(np.vstack([tr.position[None], pts]), axis=0)
@@ -204,7 +217,8 @@ class FullStackAgent(PlannerAgent):
         tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
         obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability,
                                         forecast_source=pc.forecast_source,
-                                        inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m))
+                                        inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m),
+                                        road=obs.road)
         latency["tracker"] = 1e3 * (time.perf_counter() - t1)
         return obstacles
 

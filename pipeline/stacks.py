@@ -55,7 +55,7 @@ def repo_path(path: str):
     return p if p.is_absolute() else REPO_ROOT / p
 
 
-FORECAST_SOURCES = ("perception", "tracker", "anchored")
+FORECAST_SOURCES = ("perception", "tracker", "anchored", "lane")
 
 
 @dataclass(frozen=True)

@@ -87,3 +87,27 @@ def test_a_lane_running_against_the_ego_is_never_its_current_lane():
     obs = Observation(0, 0.0, 0.1, facing_back, (), Command(CommandKind.KEEP_LANE, 0, (facing_back.lane_index,)), one_way)
     _, current, *_ = lane_context(obs, 50.0, 10.0)
     assert current is not None
+
+
+def test_the_lane_forecast_source_gives_a_track_the_ground_truth_forecast_model():
+    """`perception.forecast_source = "lane"`: a tracked car on the ring gets the forecast
+    `mpc-gt` gives the true car in that state (its lane found from the map, not the simulator);
+    a standing track keeps the anchored/constant-velocity forecast; without a map too."""
+    from pipeline.full_stack import tracks_to_obstacles
+    from pipeline.tracker import Track
+
+    road = _ring()
+    phase, speed = 0.5, 15.0
+    x, y, heading = 20.0 * np.cos(phase), 20.0 * np.sin(phase), phase + np.pi / 2
+    state = np.array([x, y, speed * np.cos(heading), speed * np.sin(heading)])
+    track = Track(3, state, np.eye(4), heading, 5.0, 2.0, 0.9, 5, 0, 5, True)
+    (ob,) = tracks_to_obstacles([track], 30, 0.1, forecast_source="lane", road=road)
+    truth = lane_following_obstacle(_car(x, y, heading, speed, ("a", "b", 0)), road, 3.0, 0.1).forecasts[0]
+    assert len(ob.forecasts) == 1 and ob.forecasts[0].probability == 1.0
+    np.testing.assert_allclose(ob.forecasts[0].positions, truth.positions, atol=1e-9)
+    np.testing.assert_allclose(ob.forecasts[0].headings, truth.headings, atol=1e-9)
+    standing = Track(4, np.array([x, y, 0.0, 0.0]), np.eye(4), heading, 5.0, 2.0, 0.9, 5, 0, 5, True)
+    for tr, rd in ((standing, road), (track, None)):
+        (lane_ob,) = tracks_to_obstacles([tr], 30, 0.1, forecast_source="lane", road=rd)
+        (cv_ob,) = tracks_to_obstacles([tr], 30, 0.1, forecast_source="anchored")
+        np.testing.assert_allclose(lane_ob.forecasts[0].positions, cv_ob.forecasts[0].positions, atol=1e-12)
