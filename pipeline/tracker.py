@@ -132,7 +132,7 @@ class TrackerConfig:
     # and the car was reborn twice within a second, each time with the detector's velocity again
     # (measured, highway-dense seed 4), so the velocity the positions had taught the track was lost.
     recover_gate_m: float = 0.0
-    # A matched track at least heading_from_velocity_mps [m/s] fast (inf: never), and faster than
+    # With velocity_heading on, a matched track at least heading_from_velocity_mps [m/s] fast, and faster than
     # heading_velocity_sigmas standard deviations of its velocity estimate, reports its Kalman
     # velocity's direction as its heading instead of the detections' smoothed yaw. Why: the
     # detector's yaw is poor off the highway, and the planner reads the heading (which side of a
@@ -145,6 +145,10 @@ class TrackerConfig:
     # the lanes into a car from behind (highway-dense seed 19). The yaw so taken is also what the
     # smoothing goes on from: a car slowing below the tests drifts back to the detector's yaw
     # within a few frames (left so: a stopped car's heading is the open case).
+    # Off by default since stop 23: on seeds 30-39, run after the choice, it made `full` crash in
+    # 12 of 80 episodes against 5 without it -- the 5 among the 12, so every extra crash was its
+    # doing -- and on seeds 40-49 in 5 against 4 (see the README, "Measured results").
+    velocity_heading: bool = False
     heading_from_velocity_mps: float = 1.0
     heading_velocity_sigmas: float = 2.0
 
@@ -152,8 +156,10 @@ class TrackerConfig:
         for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"tracker.{name} must be > 0")
-        if not (self.heading_from_velocity_mps >= 0):  # inf allowed: off
-            raise ValueError("tracker.heading_from_velocity_mps must be >= 0 (inf: off)")
+        # Finite, so that every result file stays plain JSON (no Infinity); velocity_heading
+        # is the off switch.
+        if not (np.isfinite(self.heading_from_velocity_mps) and self.heading_from_velocity_mps >= 0):
+            raise ValueError("tracker.heading_from_velocity_mps must be finite and >= 0 (tracker.velocity_heading=false turns the velocity heading off)")
         if not (np.isfinite(self.heading_velocity_sigmas) and self.heading_velocity_sigmas >= 0):
             raise ValueError("tracker.heading_velocity_sigmas must be finite and >= 0")
         if not (np.isfinite(self.recover_gate_m) and self.recover_gate_m >= 0):
@@ -190,8 +196,11 @@ class Tracker:
 
     def _heading_known(self, x: np.ndarray, P: np.ndarray) -> bool:
         """Whether the velocity of state x (4,) with covariance P (4, 4) gives the car's heading:
-        fast enough by both of the config's tests (and moving at all: atan2(0, 0) is no heading)."""
+        fast enough by both of the config's tests (and moving at all: atan2(0, 0) is no heading),
+        with velocity_heading on."""
         cfg = self.config
+        if not cfg.velocity_heading:
+            return False
         speed, speed_std = math.hypot(x[2], x[3]), math.sqrt(max(P[2, 2], P[3, 3]))
         return speed > 0.0 and speed >= cfg.heading_from_velocity_mps and speed >= cfg.heading_velocity_sigmas * speed_std
 

@@ -59,45 +59,50 @@ def test_coast_by_hits_lets_a_short_track_die_first():
 
 def test_heading_wraps_around_pi():
     frames = [[_det(0.0, 0.0, vx=-10.0, yaw=np.pi - 0.05 if k % 2 else -np.pi + 0.05)] for k in range(6)]
-    _, state, _ = _run(frames, TrackerConfig(heading_from_velocity_mps=float("inf")))  # the yaw smoothing alone
+    _, state, _ = _run(frames)  # the yaw smoothing alone (the velocity heading is off by default)
     assert abs(abs(state.tracks[0].yaw) - np.pi) < 0.1
+
+
+ON = TrackerConfig(velocity_heading=True)  # the velocity heading (off by default since stop 23)
 
 
 def test_a_moving_track_heads_along_its_velocity_a_standing_one_keeps_the_yaw():
     # A car driving along -y at 10 m/s whose detections read a yaw 2.3 rad off (the detector's
     # failure that made the MPC yield to a car in the ego's own lane).
     moving = [[_det(0.0, -1.0 * k, vx=0.0, vy=-10.0, yaw=-np.pi / 2 + 2.3)] for k in range(6)]
-    _, state, _ = _run(moving)
+    _, state, _ = _run(moving, ON)
     assert abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
-    _, state, _ = _run(moving, TrackerConfig(heading_from_velocity_mps=float("inf")))
-    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05  # off: the detections' yaw
+    _, state, _ = _run(moving)
+    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05  # off (the default): the detections' yaw
     # Standing still: the velocity has no direction to give, the detections' yaw stays.
     standing = [[_det(5.0, 5.0, vx=0.0, vy=0.0, yaw=0.7)] for _ in range(6)]
-    _, state, _ = _run(standing)
+    _, state, _ = _run(standing, ON)
     assert abs(state.tracks[0].yaw - 0.7) < 1e-6
     # Near the threshold, heading across the wrap: a car driving along -x (yaw pi).
     backwards = [[_det(-1.0 * k, 0.0, vx=-10.0, vy=0.0, yaw=0.0)] for k in range(6)]
-    _, state, _ = _run(backwards)
+    _, state, _ = _run(backwards, ON)
     assert abs(abs(state.tracks[0].yaw) - np.pi) < 0.05
     # A slow car's velocity not yet known well (a birth's wide prior, 2.8 m/s std after two
     # frames, against 4 m/s): the yaw stays until it is (1.8 m/s std after four frames).
     slow = [[_det(0.0, -0.4 * k, vx=0.0, vy=-4.0, yaw=-np.pi / 2 + 2.3)] for k in range(6)]
-    _, state, _ = _run(slow[:2])
+    _, state, _ = _run(slow[:2], ON)
     assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05
-    _, state, _ = _run(slow[:4])
+    _, state, _ = _run(slow[:4], ON)
     assert abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
     # Velocities never measured (every detection from an episode's first frame): the yaw stays,
     # however fast the positions move.
     unmeasured = [[dataclasses.replace(d, velocity_known=False) for d in frame] for frame in moving]
-    _, state, _ = _run(unmeasured)
+    _, state, _ = _run(unmeasured, ON)
     assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05
     # Coasting keeps the heading; both tests at zero still leave a standing car its yaw.
-    _, state, _ = _run(moving + [[], []])
+    _, state, _ = _run(moving + [[], []], ON)
     assert state.tracks[0].misses == 2 and abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
-    _, state, _ = _run(standing, TrackerConfig(heading_from_velocity_mps=0.0, heading_velocity_sigmas=0.0))
+    _, state, _ = _run(standing, TrackerConfig(velocity_heading=True, heading_from_velocity_mps=0.0, heading_velocity_sigmas=0.0))
     assert abs(state.tracks[0].yaw - 0.7) < 1e-6
     with pytest.raises(ValueError, match="heading_from_velocity_mps"):
         TrackerConfig(heading_from_velocity_mps=float("nan"))
+    with pytest.raises(ValueError, match="velocity_heading=false"):
+        TrackerConfig(heading_from_velocity_mps=float("inf"))  # no Infinity in the result files
     with pytest.raises(ValueError, match="heading_velocity_sigmas"):
         TrackerConfig(heading_velocity_sigmas=-1.0)
 
