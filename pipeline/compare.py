@@ -153,6 +153,21 @@ def markdown(comp: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+# Metrics whose per-episode value is 0 or 1: their interval is a binomial one.
+RATE_METRICS = ("collision_rate", "comfort_rate", "offroad_rate")
+
+
+def bar_error(row: dict, metric: str) -> tuple[float, float]:
+    """Error bar (below, above the mean) of one aggregated row: the Wilson interval for a rate
+    (the normal one runs below 0 at a few crashes in 80 episodes), else mean +- ci95."""
+    if row["mean"] is None:
+        return 0.0, 0.0
+    if metric in RATE_METRICS:
+        lo, hi = wilson_interval(int(round(row["mean"] * row["n"])), row["n"])
+        return max(row["mean"] - lo, 0.0), max(hi - row["mean"], 0.0)
+    return row["ci95"] or 0.0, row["ci95"] or 0.0
+
+
 def plot_bars(comp: dict, out: Path) -> Path:
     stacks = comp["stacks"]
     metrics = list(EPISODE_VALUES)
@@ -160,12 +175,12 @@ def plot_bars(comp: dict, out: Path) -> Path:
     fig, axes = plt.subplots(3, 3, figsize=(12, 9 + 0.25 * max(len(stacks) - 4, 0)))
     for ax, m in zip(axes.flat, metrics):
         means = [s["rows"]["all"][m]["mean"] or 0.0 for s in stacks]
-        errs = [s["rows"]["all"][m]["ci95"] or 0.0 for s in stacks]
+        errs = np.array([bar_error(s["rows"]["all"][m], m) for s in stacks]).T  # (2, stacks): below, above
         ax.bar(range(len(stacks)), means, yerr=errs, capsize=4, color=[f"C{i}" for i in range(len(stacks))])
         ax.set_xticks(range(len(stacks)), [s["stack"] for s in stacks], rotation=35, ha="right", rotation_mode="anchor", fontsize=7)
         better = "higher" if EPISODE_VALUES[m][1] else "lower"
         ax.set_title(f"{m} ({better} is better)", fontsize=9)
-    fig.suptitle("All scenarios: mean with 95% confidence interval over episodes")
+    fig.suptitle("All scenarios: mean with 95% confidence interval over episodes (Wilson for the rates)")
     fig.tight_layout()
     path = out / "metrics_bars.png"
     fig.savefig(path, dpi=100)

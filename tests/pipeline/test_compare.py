@@ -5,7 +5,7 @@ import math
 import pytest
 
 from pipeline.cli import main
-from pipeline.compare import run_compare, wilson_interval
+from pipeline.compare import bar_error, run_compare, wilson_interval
 from pipeline.results import ResultsError
 
 
@@ -63,3 +63,15 @@ def test_wilson_interval_closed_forms():
     assert all(math.isnan(v) for v in wilson_interval(0, 0))
     with pytest.raises(ValueError, match="0 <= k <= n"):
         wilson_interval(3, 2)
+
+
+def test_rate_bars_use_the_wilson_interval_and_never_run_below_zero():
+    # 2 crashes in 80 episodes: mean +- 1.96 sd / sqrt(n) would reach below 0 (0.025 - 0.034).
+    row = {"mean": 2 / 80, "std": math.sqrt(2 / 80 * 78 / 80), "ci95": 1.96 * math.sqrt(2 / 80 * 78 / 80) / math.sqrt(80), "n": 80}
+    below, above = bar_error(row, "collision_rate")
+    lo, hi = wilson_interval(2, 80)
+    assert math.isclose(row["mean"] - below, lo) and math.isclose(row["mean"] + above, hi) and lo > 0
+    assert row["mean"] - row["ci95"] < 0
+    # Other metrics keep the symmetric normal interval; an empty row has none.
+    assert bar_error(row, "route_completion") == (row["ci95"], row["ci95"])
+    assert bar_error({"mean": None, "std": None, "ci95": None, "n": 0}, "collision_rate") == (0.0, 0.0)
