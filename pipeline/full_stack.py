@@ -110,10 +110,12 @@ def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int 
     (measured, highway-dense seed 4); the MPC's follow speed comes from the forecast.
     "lane": `mpc-gt`'s forecast model on the track's perceived state -- constant velocity in the
     Frenet frame of the closest lane along the track's heading (`road`, the map), one forecast
-    with probability 1 -- and "anchored" for a track slower than 0.5 m/s, off the map or moving
-    against its lane (or with no map). Not the default: on seeds 30-49 it was no better than
-    "anchored" (README, "Measured results", stop 23), and without the tracker's velocity heading
-    the detector's yaw picks wrong lanes off the highway (15 of 80 crashed against 5)."""
+    with probability 1 -- and "anchored" for a track slower than 0.5 m/s, with no lane within 90
+    degrees of its heading or with no map. The lane has no distance limit (as for the ego's own
+    lane, `RoadMap.closest_lane_along`): a track far off every lane keeps its offset from the
+    closest. Not the default: on seeds 30-49 it was no better than "anchored" (README, "Measured
+    results", stop 23), and without the tracker's velocity heading the detector's yaw picks
+    wrong lanes off the highway (15 of 80 crashed on seeds 30-39, against 5)."""
     if forecast_source not in FORECAST_SOURCES:
         raise ValueError(f"forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {forecast_source!r}")
     t = dt_s * np.arange(1, horizon_steps + 1)

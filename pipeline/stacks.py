@@ -71,9 +71,10 @@ class PerceptionStackConfig:
     max_forecast_modes: int = 2  # most likely motion modes per track handed to the planner
     min_mode_probability: float = 0.1
     # Where the planner's obstacle forecasts come from: "perception" (the motion head's modes,
-    # attached to their tracks), "tracker" (constant velocity from the Kalman state) or
+    # attached to their tracks), "tracker" (constant velocity from the Kalman state),
     # "anchored" (the motion head's modes on the track's position and Kalman velocity;
-    # pipeline.full_stack.tracks_to_obstacles says why). Anchored took `full` from 9 to 5
+    # pipeline.full_stack.tracks_to_obstacles says why) or "lane" (mpc-gt's lane-following
+    # forecast on the track's state; tried at stop 23, not better). Anchored took `full` from 9 to 5
     # crashed episodes of 80 on seeds 0-9 (highway-dense 4 -> 1), both with the first frame's
     # velocities untrusted (results/full_f0_s0, results/full_f0_anch_s0); seeds 10-29 were
     # kept out of the choice. On the final code: 6 on seeds 0-9, 14 of 160 on seeds 10-29

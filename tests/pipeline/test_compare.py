@@ -75,3 +75,7 @@ def test_rate_bars_use_the_wilson_interval_and_never_run_below_zero():
     # Other metrics keep the symmetric normal interval; an empty row has none.
     assert bar_error(row, "route_completion") == (row["ci95"], row["ci95"])
     assert bar_error({"mean": None, "std": None, "ci95": None, "n": 0}, "collision_rate") == (0.0, 0.0)
+    # No event: nothing below the mean, the Wilson upper end above it; every rate takes this path.
+    zero = {"mean": 0.0, "std": 0.0, "ci95": 0.0, "n": 80}
+    for metric in ("collision_rate", "offroad_rate", "comfort_rate"):
+        assert bar_error(zero, metric) == (0.0, wilson_interval(0, 80)[1])

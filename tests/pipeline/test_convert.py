@@ -111,3 +111,26 @@ def test_the_lane_forecast_source_gives_a_track_the_ground_truth_forecast_model(
         (lane_ob,) = tracks_to_obstacles([tr], 30, 0.1, forecast_source="lane", road=rd)
         (cv_ob,) = tracks_to_obstacles([tr], 30, 0.1, forecast_source="anchored")
         np.testing.assert_allclose(lane_ob.forecasts[0].positions, cv_ob.forecasts[0].positions, atol=1e-12)
+
+
+def test_the_lane_source_falls_back_to_the_anchored_modes():
+    """Where no lane forecast is made (no map; standing), a track with the motion head's modes
+    gets exactly the "anchored" obstacle, modes and probabilities included."""
+    from pipeline.full_stack import tracks_to_obstacles
+    from pipeline.tracker import Track
+
+    t = 0.1 * np.arange(1, 31)
+    origin = np.array([0.0, 0.0, 20.0, 0.0])
+    modes = np.stack([origin[:2] + t[:, None] * origin[2:], origin[:2] + t[:, None] * origin[2:] + np.stack([0 * t, 0.2 * t], 1)])
+    for velocity in ((15.0, 0.0), (0.0, 0.0)):
+        track = Track(5, np.array([1.0, 0.5, *velocity]), np.eye(4), 0.0, 5.0, 2.0, 0.9, 5, 0, 5, True,
+                      forecasts=modes, forecast_probs=np.array([0.7, 0.3]), forecast_origin=origin)
+        road = None if velocity[0] else _ring()
+        (lane_ob,) = tracks_to_obstacles([track], 30, 0.1, forecast_source="lane", road=road)
+        (anchored,) = tracks_to_obstacles([track], 30, 0.1, forecast_source="anchored")
+        assert len(lane_ob.forecasts) == 2
+        for a, b in zip(lane_ob.forecasts, anchored.forecasts):
+            assert a.probability == b.probability
+            np.testing.assert_allclose(a.positions, b.positions, atol=1e-12)
+        # and they are the anchored modes, not the raw ones: moved onto the track's position
+        np.testing.assert_allclose(lane_ob.forecasts[0].positions[0], track.position + 0.1 * track.velocity, atol=1e-12)
