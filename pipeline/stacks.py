@@ -179,10 +179,14 @@ class PlannerAgent:
         self.steer_from_plan = steer_from_plan
         self.controller = TrajectoryController(config.controller)
         self._last_control = (0.0, 0.0)
+        # [m/s^2] the smoothed profile's acceleration at the end of the interval just executed:
+        # where the next jerk-limited profile starts (see smooth_plan).
+        self._profile_accel = 0.0
 
     def reset(self, info: EpisodeInfo) -> None:
         self.planner.reset()
         self._last_control = (0.0, 0.0)
+        self._profile_accel = 0.0
 
     def obstacles(self, obs: Observation, latency: dict[str, float], events: list[str]):
         """The obstacles the planner sees: ground truth here; the full stack overrides this
@@ -206,7 +210,7 @@ class PlannerAgent:
         result = self.planner.plan(pin)
         t2 = time.perf_counter()
         latency["planner"] = 1e3 * (t2 - t1)
-        traj, smooth_events = smooth_plan(self.smoother, result, self._last_control[0])
+        traj, smooth_events, smoothed = smooth_plan(self.smoother, result, self._profile_accel)
         if self.smoother is not None:
             latency["smoothing"] = 1e3 * (time.perf_counter() - t2)
         # Smoothed plans start at the current acceleration: track them by interval (see control()).
@@ -216,6 +220,9 @@ class PlannerAgent:
             # its first steering is the command (pure pursuit on the plan would cut corners).
             steer = self.controller.limit_steering(float(traj.steering[0]), pin.ego.speed, pin.ego.steering, traj.dt_s)
         self._last_control = (accel, steer)
+        # A smoothed profile goes on from its own acceleration at dt; an unsmoothed plan (held
+        # piecewise constant) from the command.
+        self._profile_accel = float(traj.acceleration[1]) if smoothed else accel
         events = tuple(upstream_events) + smooth_events + (() if pin.command_feasible else ("command_infeasible",))
         if result.status != PlanStatus.OK:
             events = events + (f"planner:{result.status.value}:{result.stats.reason}",)
@@ -226,18 +233,26 @@ class PlannerAgent:
         return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events, perceived)
 
 
-def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: float) -> tuple[Trajectory, tuple[str, ...]]:
+def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: float) -> tuple[Trajectory, tuple[str, ...], bool]:
     """Jerk-limit the plan. Braking fallbacks and rejected inputs pass through unsmoothed: the
-    smoother would soften an emergency stop to the comfort limits."""
+    smoother would soften an emergency stop to the comfort limits. Returns the trajectory, its
+    events, and whether it is the smoothed one.
+
+    current_accel [m/s^2] is where the new profile starts: the last smoothed profile's
+    acceleration at dt, not the last command. The command is the profile's mean over the
+    interval (`TrajectoryController`, interval feed-forward), half a jerk step short of its
+    end; restarting from it lost that half step every frame, so the commands ramped at half
+    the jerk limit (measured: braking for a car ahead went 0, -0.20, -0.39, -0.59, -0.78 m/s^2
+    at 10 Hz where the limit of 3.9 m/s^3 allows steps of 0.39)."""
     if smoother is None or result.status in (PlanStatus.FALLBACK_BRAKE, PlanStatus.INVALID_INPUT):
-        return result.trajectory, ()
+        return result.trajectory, (), False
     if float(np.min(result.trajectory.acceleration[:11])) < smoother.config.accel_min_mps2 - 0.5:
         # The plan brakes harder than comfort allows within 1 s: an emergency, not to be softened.
-        return result.trajectory, ("smoothing:bypassed (emergency braking)",)
+        return result.trajectory, ("smoothing:bypassed (emergency braking)",), False
     sm = smoother.smooth(result.trajectory, current_accel)
     if sm.status in (SmoothingStatus.OK, SmoothingStatus.LIMITED):
-        return sm.trajectory, ()
-    return result.trajectory, (f"smoothing:{sm.status.value}",)
+        return sm.trajectory, (), True
+    return result.trajectory, (f"smoothing:{sm.status.value}",), False
 
 
 STACK_NAMES = ("idm", "mpc-gt", "full", "learned", "hybrid")

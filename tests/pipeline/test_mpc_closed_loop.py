@@ -48,3 +48,17 @@ def test_same_seed_same_motion(runs):
     a = np.array([[f.ego.x, f.ego.y, f.ego.speed] for f in record.frames])
     b = np.array([[f.ego.x, f.ego.y, f.ego.speed] for f in again.frames])
     np.testing.assert_array_equal(a, b)
+
+
+def test_smoothed_braking_ramps_at_the_jerk_limit():
+    """highway-dense seed 55 starts 10 m behind a car 5 m/s slower: the plan brakes at once.
+    While the plan is smoothed, each command must step by the smoother's full jerk limit
+    (jerk * dt), not half of it (the profile once restarted from the interval's mean)."""
+    cfg = load_stack_config(None, ("mpc.solver.compile_functions=false",))
+    record = run_episode(get_scenario("highway-dense"), build_stack("mpc-gt", cfg), seed=55, max_steps=5)
+    accel = np.array([f.control.acceleration for f in record.frames])
+    smoothed = [not any(e.startswith("smoothing:") for e in f.events) for f in record.frames]
+    step = cfg.smoother.jerk_max_mps3 * record.dt_s
+    assert all(smoothed[:4]), [f.events for f in record.frames]
+    np.testing.assert_allclose(np.diff(accel[:4]), -step, rtol=0.05)
+    assert not record.frames[-1].crashed
