@@ -139,10 +139,20 @@ class StackConfig:
 
     planner_costs names a cost set in configs/planner/ (comfortable, assertive, ...); its
     contents become the `mpc` table, which the stack file's own [mpc] table and --set
-    mpc.<key>=... refine."""
+    mpc.<key>=... refine.
+
+    smoothing_start: where each frame's jerk-limited profile starts (`smooth_plan`).
+    "command": at the last command, the mean of the last profile over its interval, half a jerk
+    step short of the profile's end, so the commands ramp at half the smoother's jerk limit.
+    "profile": at the last profile's acceleration at dt, so they ramp at the full limit. The
+    default stays "command": on the fresh seeds 70-89 "profile" answered sooner (FCP-diamond
+    q1 8.8 -> 6.5 frames for `full`, 10.3 -> 9.2 for `mpc-gt`) but crashed more (`full` 17 of
+    160 against 12, `mpc-gt` 7 against 5) and was less often comfortable (README, "Measured
+    results")."""
 
     planner_costs: str = "comfortable"
     smoothing: bool = True
+    smoothing_start: str = "command"
     run: RunConfig = field(default_factory=RunConfig)
     idm: IdmConfig = field(default_factory=IdmConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
@@ -152,6 +162,13 @@ class StackConfig:
     perception: PerceptionStackConfig = field(default_factory=PerceptionStackConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     learned: LearnedStackConfig = field(default_factory=LearnedStackConfig)
+
+    def __post_init__(self) -> None:
+        if self.smoothing_start not in SMOOTHING_STARTS:
+            raise ValueError(f"smoothing_start must be one of {', '.join(SMOOTHING_STARTS)}, got {self.smoothing_start!r}")
+
+
+SMOOTHING_STARTS = ("command", "profile")
 
 
 def planned_path(traj: Trajectory) -> PlannedPath:
@@ -179,8 +196,7 @@ class PlannerAgent:
         self.steer_from_plan = steer_from_plan
         self.controller = TrajectoryController(config.controller)
         self._last_control = (0.0, 0.0)
-        # [m/s^2] the smoothed profile's acceleration at the end of the interval just executed:
-        # where the next jerk-limited profile starts (see smooth_plan).
+        # [m/s^2] where the next frame's jerk-limited profile starts (StackConfig.smoothing_start).
         self._profile_accel = 0.0
 
     def reset(self, info: EpisodeInfo) -> None:
@@ -220,9 +236,9 @@ class PlannerAgent:
             # its first steering is the command (pure pursuit on the plan would cut corners).
             steer = self.controller.limit_steering(float(traj.steering[0]), pin.ego.speed, pin.ego.steering, traj.dt_s)
         self._last_control = (accel, steer)
-        # A smoothed profile goes on from its own acceleration at dt; an unsmoothed plan (held
-        # piecewise constant) from the command.
-        self._profile_accel = float(traj.acceleration[1]) if smoothed else accel
+        # With smoothing_start "profile", a smoothed profile goes on from its own acceleration at
+        # dt; otherwise, and after an unsmoothed plan (held piecewise constant), from the command.
+        self._profile_accel = float(traj.acceleration[1]) if smoothed and self.config.smoothing_start == "profile" else accel
         events = tuple(upstream_events) + smooth_events + (() if pin.command_feasible else ("command_infeasible",))
         if result.status != PlanStatus.OK:
             events = events + (f"planner:{result.status.value}:{result.stats.reason}",)
@@ -238,12 +254,12 @@ def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: floa
     smoother would soften an emergency stop to the comfort limits. Returns the trajectory, its
     events, and whether it is the smoothed one.
 
-    current_accel [m/s^2] is where the new profile starts: the last smoothed profile's
-    acceleration at dt, not the last command. The command is the profile's mean over the
-    interval (`TrajectoryController`, interval feed-forward), half a jerk step short of its
-    end; restarting from it lost that half step every frame, so the commands ramped at half
-    the jerk limit (measured: braking for a car ahead went 0, -0.20, -0.39, -0.59, -0.78 m/s^2
-    at 10 Hz where the limit of 3.9 m/s^3 allows steps of 0.39)."""
+    current_accel [m/s^2] is where the new profile starts (StackConfig.smoothing_start). The
+    command is the profile's mean over its first interval (`TrajectoryController`, interval
+    feed-forward), half a jerk step short of the profile's end: restarting from the command
+    loses that half step every frame (measured, `mpc-gt` braking for a car ahead: 0, -0.20,
+    -0.39, -0.59, -0.78 m/s^2 at 10 Hz; from the profile: 0, -0.20, -0.59, -0.98, -1.37,
+    steps of the 3.9 m/s^3 limit's 0.39)."""
     if smoother is None or result.status in (PlanStatus.FALLBACK_BRAKE, PlanStatus.INVALID_INPUT):
         return result.trajectory, (), False
     if float(np.min(result.trajectory.acceleration[:11])) < smoother.config.accel_min_mps2 - 0.5:

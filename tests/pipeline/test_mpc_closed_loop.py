@@ -50,15 +50,22 @@ def test_same_seed_same_motion(runs):
     np.testing.assert_array_equal(a, b)
 
 
-def test_smoothed_braking_ramps_at_the_jerk_limit():
+@pytest.mark.parametrize("start, fraction", [("command", 0.5), ("profile", 1.0)])
+def test_smoothed_braking_ramp_follows_smoothing_start(start, fraction):
     """highway-dense seed 55 starts 10 m behind a car 5 m/s slower: the plan brakes at once.
-    While the plan is smoothed, each command must step by the smoother's full jerk limit
-    (jerk * dt), not half of it (the profile once restarted from the interval's mean)."""
-    cfg = load_stack_config(None, ("mpc.solver.compile_functions=false",))
+    While the plan is smoothed, each command steps by the smoother's jerk limit (jerk * dt) when
+    the profile goes on from its own end ("profile"), by half of it when it restarts from the
+    command, the interval's mean ("command", the default)."""
+    cfg = load_stack_config(None, ("mpc.solver.compile_functions=false", f"smoothing_start={start}"))
     record = run_episode(get_scenario("highway-dense"), build_stack("mpc-gt", cfg), seed=55, max_steps=5)
     accel = np.array([f.control.acceleration for f in record.frames])
     smoothed = [not any(e.startswith("smoothing:") for e in f.events) for f in record.frames]
     step = cfg.smoother.jerk_max_mps3 * record.dt_s
     assert all(smoothed[:4]), [f.events for f in record.frames]
-    np.testing.assert_allclose(np.diff(accel[:4]), -step, rtol=0.05)
+    np.testing.assert_allclose(np.diff(accel[:4]), -fraction * step, rtol=0.05)
     assert not record.frames[-1].crashed
+
+
+def test_unknown_smoothing_start_is_an_error_naming_the_key():
+    with pytest.raises(ValueError, match="smoothing_start"):
+        load_stack_config(None, ("smoothing_start=end",))
