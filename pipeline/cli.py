@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     ol.add_argument("--threads", type=int, default=2)
 
     ol.add_argument("--no-feedback", action="store_true", help="fixed partition (straight-ahead pose history): the feedback ablation")
+    ol.add_argument("--set", action="append", default=[], metavar="tracker.KEY=VALUE",
+                    help="override a key of the stack config's tracker (or perception.score_threshold) for the tracking metrics")
     ol.add_argument("--planner", type=Path, default=None, help="learned planner checkpoint (egoflow train-planner): adds the planning metrics")
 
     tp = sub.add_parser("train-planner", help="train the learned planner by imitation on a dataset, on a perception checkpoint's features")
@@ -252,12 +254,18 @@ def _open_loop(args) -> int:
         from planner.learned import load_planner
 
         load_planner(args.planner, perception_checkpoint=args.checkpoint)  # a missing, corrupt or mismatched file, before any work
+    from pipeline.evaluate import load_stack_config
     from pipeline.open_loop import tracking_metrics
     from pipeline.results import write_json
 
+    for text in args.set:
+        if not text.startswith(("tracker.", "perception.score_threshold=")):
+            raise ValueError(f"--set {text}: open-loop takes tracker.* keys and perception.score_threshold only")
+    stack = load_stack_config(None, tuple(args.set))  # an unknown key or bad value, before any work
     result = evaluate_checkpoint(args.checkpoint, args.data, args.out, threads=args.threads, split=args.split, seed=args.seed,
                                  feedback=not args.no_feedback)
-    result["tracking"] = tracking_metrics(args.checkpoint, args.data, split=args.split, threads=args.threads, feedback=not args.no_feedback)
+    result["tracking"] = tracking_metrics(args.checkpoint, args.data, split=args.split, threads=args.threads, feedback=not args.no_feedback,
+                                          tracker_config=stack.tracker, score_threshold=stack.perception.score_threshold)
     path = args.out / "metrics.json"
     merged = json.loads(path.read_text()) if path.is_file() else {}
     merged["tracking"] = result["tracking"]

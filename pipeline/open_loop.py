@@ -1,7 +1,8 @@
 """Open-loop tracking metrics: replay held-out recorded episodes through the perception wrapper
 (exactly as the stack runs it: one frame at a time, executed poses, cached history) and the
 tracker, then score the confirmed tracks against the ground-truth track ids (AMOTA, AMOTP, MOTA,
-IDS; objects within 50 m). Appended to the `tracking` part of `egoflow open-loop`'s metrics.json.
+IDS; objects within 50 m) and their velocities against the truth's (`velocity_errors`).
+Appended to the `tracking` part of `egoflow open-loop`'s metrics.json.
 """
 
 from __future__ import annotations
@@ -15,6 +16,25 @@ from pipeline.tracker import Tracker, TrackerConfig, TrackerState
 from pipeline.tracking_metrics import FrameObjects, amota
 
 RANGE_M = 50.0
+VELOCITY_MATCH_M = 2.0  # a ground-truth car's velocity is scored against the nearest track within this [m]
+CROSSING_MIN_ANGLE_RAD = 0.5  # cars heading this far off the ego's heading ...
+CROSSING_MIN_SPEED_MPS = 2.0  # ... and moving: crossing (or oncoming) traffic
+
+
+def velocity_errors(errors: list[float], crossing: list[bool]) -> dict:
+    """Summary of |track velocity - true velocity| [m/s] per (ground-truth car, frame) pair:
+    median, mean, share above 3 m/s and count, for all pairs and for the crossing cars alone.
+    Why: the planner reads a car's future from its track's velocity, and a crossing car's
+    is the one the detector's own velocity gets worst."""
+    e = np.asarray(errors, dtype=float)
+    c = np.asarray(crossing, dtype=bool)
+
+    def part(x: np.ndarray) -> dict:
+        if x.size == 0:
+            return {"median": None, "mean": None, "share_over_3": None, "n": 0}
+        return {"median": float(np.median(x)), "mean": float(np.mean(x)), "share_over_3": float(np.mean(x > 3.0)), "n": int(x.size)}
+
+    return {"all": part(e), "crossing": part(e[c] if e.size else e)}
 
 
 class _Pose:
@@ -58,6 +78,8 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
         _, episodes = split_episodes(episodes, model.config.train.val_fraction, model.config.train.split_seed)
     tracker = Tracker(tracker_config or TrackerConfig())
     frames_scored: list[FrameObjects] = []
+    vel_errors: list[float] = []
+    vel_crossing: list[bool] = []
     total = sum(min(e.frames, max_frames_per_episode or e.frames) for e in episodes)
     bar = tqdm(total=total, desc="open-loop tracking", unit="frame", disable=not progress)
     for n_ep, ep in enumerate(episodes):
@@ -80,6 +102,16 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
             c, s = np.cos(h), np.sin(h)
             gt_xy = np.stack([x + c * boxes[:, 0] - s * boxes[:, 1], y + s * boxes[:, 0] + c * boxes[:, 1]], axis=1) if len(boxes) else np.zeros((0, 2))
             hyp = [t for t in tracks if np.hypot(t.position[0] - x, t.position[1] - y) <= RANGE_M]
+            if hyp and len(boxes):
+                # boxes: (x, y, z, l, w, h, yaw, vx, vy, id) in the ego frame (sims.recorder)
+                gt_v = np.stack([c * boxes[:, 7] - s * boxes[:, 8], s * boxes[:, 7] + c * boxes[:, 8]], axis=1)
+                hyp_xy = np.array([t.position for t in hyp])  # (H, 2)
+                dist = np.hypot(*(hyp_xy[None, :, :] - gt_xy[:, None, :]).transpose(2, 0, 1))  # (G, H)
+                nearest = np.argmin(dist, axis=1)
+                for g in np.where(dist[np.arange(len(boxes)), nearest] <= VELOCITY_MATCH_M)[0]:
+                    vel_errors.append(float(np.hypot(*(hyp[nearest[g]].velocity - gt_v[g]))))
+                    off_heading = abs(float(np.arctan2(np.sin(boxes[g, 6]), np.cos(boxes[g, 6]))))
+                    vel_crossing.append(off_heading > CROSSING_MIN_ANGLE_RAD and float(np.hypot(*gt_v[g])) > CROSSING_MIN_SPEED_MPS)
             frames_scored.append(
                 FrameObjects(
                     gt_ids=boxes[:, 9].astype(int) + offset if len(boxes) else np.zeros(0, dtype=int),
@@ -91,4 +123,4 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
             )
             bar.update(1)
     bar.close()
-    return amota(frames_scored)
+    return {**amota(frames_scored), "velocity_errors": velocity_errors(vel_errors, vel_crossing)}

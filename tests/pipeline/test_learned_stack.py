@@ -119,7 +119,26 @@ def test_cli_open_loop_writes_every_part_of_metrics_json(trained, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"detection", "motion", "tracking", "planning"} <= set(metrics)
     assert {"AMOTA", "MOTA", "IDS"} <= set(metrics["tracking"])
+    vel = metrics["tracking"]["velocity_errors"]
+    assert vel["all"]["n"] >= vel["crossing"]["n"] and vel["all"]["n"] > 0
     assert metrics["planning"]["L2_3s"] == pytest.approx(manifest["metrics"]["planning"]["L2_3s"], rel=1e-4)
+
+
+def test_cli_open_loop_tracker_overrides_change_the_tracking_only(trained, capsys):
+    """--set tracker.*: the same detections through another tracker (min_hits 1 reports a track
+    at its first match, so at least as many tracks are scored); other sections are refused."""
+    from pipeline.cli import main
+
+    root, data, _ = trained
+    out = root / "open_loop_hits1"
+    assert main(["open-loop", "--checkpoint", str(FLOWAD), "--data", str(data), "--out", str(out), "--threads", "1",
+                 "--set", "tracker.min_hits=1"]) == 0
+    hits1 = json.loads((out / "metrics.json").read_text())
+    default = json.loads((root / "open_loop" / "metrics.json").read_text())
+    assert hits1["detection"] == default["detection"]
+    assert hits1["tracking"]["velocity_errors"]["all"]["n"] >= default["tracking"]["velocity_errors"]["all"]["n"]
+    assert main(["open-loop", "--checkpoint", str(FLOWAD), "--data", str(data), "--out", str(out), "--set", "mpc.horizon=3"]) == 2
+    assert "tracker.* keys" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not LEARNED.is_file(), reason="no shipped learned planner")

@@ -59,3 +59,13 @@ def test_amota_perfect_and_empty():
     assert res["AMOTA"] == pytest.approx(1.0) and res["AMOTP"] == pytest.approx(0.0) and res["IDS"] == 0
     res = amota([_frame([(1, 0, 0)], [])])
     assert res["AMOTA"] == 0.0 and res["AMOTP"] == 2.0
+
+
+def test_velocity_errors_summarise_all_and_crossing_pairs():
+    from pipeline.open_loop import velocity_errors
+
+    out = velocity_errors([0.5, 1.0, 4.0, 6.0], [False, False, True, True])
+    assert out["all"] == {"median": 2.5, "mean": 2.875, "share_over_3": 0.5, "n": 4}
+    assert out["crossing"] == {"median": 5.0, "mean": 5.0, "share_over_3": 1.0, "n": 2}
+    empty = velocity_errors([], [])
+    assert empty["all"]["n"] == 0 and empty["all"]["median"] is None and empty["crossing"]["n"] == 0
