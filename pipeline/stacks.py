@@ -146,9 +146,9 @@ class StackConfig:
     step short of the profile's end, so the commands ramp at half the smoother's jerk limit.
     "profile": at the last profile's acceleration at dt, so they ramp at the full limit. The
     default stays "command": on the fresh seeds 70-89 "profile" answered sooner (FCP-diamond
-    q1 8.8 -> 6.5 frames for `full`, 10.3 -> 9.2 for `mpc-gt`) but crashed more (`full` 17 of
-    160 against 12, `mpc-gt` 7 against 5) and was less often comfortable (README, "Measured
-    results")."""
+    q1, paired by episode: -1.25 frames for `full`, -0.34 for `mpc-gt`) but crashed more
+    (`full` 17 of 160 against 12, `mpc-gt` 7 against 5) and was less often comfortable
+    (README, "Measured results")."""
 
     planner_costs: str = "comfortable"
     smoothing: bool = True
