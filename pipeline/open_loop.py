@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.tracker import Tracker, TrackerConfig, TrackerState
+from pipeline.tracker import Tracker, TrackerConfig, TrackerState, wrap_angle
 from pipeline.tracking_metrics import FrameObjects, amota
 
 RANGE_M = 50.0
@@ -34,7 +34,7 @@ def velocity_errors(errors: list[float], crossing: list[bool]) -> dict:
             return {"median": None, "mean": None, "share_over_3": None, "n": 0}
         return {"median": float(np.median(x)), "mean": float(np.mean(x)), "share_over_3": float(np.mean(x > 3.0)), "n": int(x.size)}
 
-    return {"all": part(e), "crossing": part(e[c] if e.size else e)}
+    return {"all": part(e), "crossing": part(e[c])}
 
 
 class _Pose:
@@ -106,11 +106,11 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
                 # boxes: (x, y, z, l, w, h, yaw, vx, vy, id) in the ego frame (sims.recorder)
                 gt_v = np.stack([c * boxes[:, 7] - s * boxes[:, 8], s * boxes[:, 7] + c * boxes[:, 8]], axis=1)
                 hyp_xy = np.array([t.position for t in hyp])  # (H, 2)
-                dist = np.hypot(*(hyp_xy[None, :, :] - gt_xy[:, None, :]).transpose(2, 0, 1))  # (G, H)
+                dist = np.linalg.norm(hyp_xy[None, :, :] - gt_xy[:, None, :], axis=-1)  # (G, H)
                 nearest = np.argmin(dist, axis=1)
                 for g in np.where(dist[np.arange(len(boxes)), nearest] <= VELOCITY_MATCH_M)[0]:
                     vel_errors.append(float(np.hypot(*(hyp[nearest[g]].velocity - gt_v[g]))))
-                    off_heading = abs(float(np.arctan2(np.sin(boxes[g, 6]), np.cos(boxes[g, 6]))))
+                    off_heading = abs(float(wrap_angle(boxes[g, 6])))  # yaw in the ego frame
                     vel_crossing.append(off_heading > CROSSING_MIN_ANGLE_RAD and float(np.hypot(*gt_v[g])) > CROSSING_MIN_SPEED_MPS)
             frames_scored.append(
                 FrameObjects(

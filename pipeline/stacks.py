@@ -133,6 +133,9 @@ class LearnedStackConfig:
         return repo_path(self.checkpoint)
 
 
+SMOOTHING_STARTS = ("command", "profile")  # see StackConfig.smoothing_start
+
+
 @dataclass(frozen=True)
 class StackConfig:
     """The whole stack's configuration (configs/stack/default.toml).
@@ -166,9 +169,6 @@ class StackConfig:
     def __post_init__(self) -> None:
         if self.smoothing_start not in SMOOTHING_STARTS:
             raise ValueError(f"smoothing_start must be one of {', '.join(SMOOTHING_STARTS)}, got {self.smoothing_start!r}")
-
-
-SMOOTHING_STARTS = ("command", "profile")
 
 
 def planned_path(traj: Trajectory) -> PlannedPath:
