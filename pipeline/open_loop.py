@@ -21,20 +21,43 @@ CROSSING_MIN_ANGLE_RAD = 0.5  # cars heading this far off the ego's heading ...
 CROSSING_MIN_SPEED_MPS = 2.0  # ... and moving: crossing (or oncoming) traffic
 
 
-def velocity_errors(errors: list[float], crossing: list[bool]) -> dict:
+TRACK_HITS_BINS = ((1, 5), (6, 10), (11, None))  # track matches so far, for velocity_errors' crossing_by_track_hits
+
+
+def velocity_errors(errors: list[float], crossing: list[bool], hits: list[int] | None = None,
+                    along_track_m: list[float] | None = None) -> dict:
     """Summary of |track velocity - true velocity| [m/s] per (ground-truth car, frame) pair:
     median, mean, share above 3 m/s and count, for all pairs and for the crossing cars alone.
     Why: the planner reads a car's future from its track's velocity, and a crossing car's
-    is the one the detector's own velocity gets worst."""
+    is the one the detector's own velocity gets worst.
+
+    hits: the track's matches so far per pair; gives `crossing_by_track_hits`, the crossing
+    cars' summary per bin of TRACK_HITS_BINS ("1-5", "6-10", "11+"). Why: a young track's
+    velocity is still the detector's, an old one's comes from the positions, and the two fail
+    differently. along_track_m: the track's position minus the car's, along the car's true
+    direction [m] (negative: behind); gives `along_track_median_m` for all and for crossing
+    pairs -- a track that underestimates a car's speed trails it."""
     e = np.asarray(errors, dtype=float)
     c = np.asarray(crossing, dtype=bool)
+    a = None if along_track_m is None else np.asarray(along_track_m, dtype=float)
 
-    def part(x: np.ndarray) -> dict:
+    def part(mask: np.ndarray) -> dict:
+        x = e[mask]
         if x.size == 0:
-            return {"median": None, "mean": None, "share_over_3": None, "n": 0}
-        return {"median": float(np.median(x)), "mean": float(np.mean(x)), "share_over_3": float(np.mean(x > 3.0)), "n": int(x.size)}
+            out = {"median": None, "mean": None, "share_over_3": None, "n": 0}
+        else:
+            out = {"median": float(np.median(x)), "mean": float(np.mean(x)), "share_over_3": float(np.mean(x > 3.0)), "n": int(x.size)}
+        if a is not None:
+            out["along_track_median_m"] = float(np.median(a[mask])) if x.size else None
+        return out
 
-    return {"all": part(e), "crossing": part(e[c])}
+    result = {"all": part(np.ones(e.shape, dtype=bool)), "crossing": part(c)}
+    if hits is not None:
+        h = np.asarray(hits, dtype=int)
+        result["crossing_by_track_hits"] = {
+            f"{lo}+" if hi is None else f"{lo}-{hi}": part(c & (h >= lo) & ((h <= hi) if hi is not None else True))
+            for lo, hi in TRACK_HITS_BINS}
+    return result
 
 
 class _Pose:
@@ -80,6 +103,8 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
     frames_scored: list[FrameObjects] = []
     vel_errors: list[float] = []
     vel_crossing: list[bool] = []
+    vel_hits: list[int] = []
+    vel_along: list[float] = []
     total = sum(min(e.frames, max_frames_per_episode or e.frames) for e in episodes)
     bar = tqdm(total=total, desc="open-loop tracking", unit="frame", disable=not progress)
     for n_ep, ep in enumerate(episodes):
@@ -109,9 +134,13 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
                 dist = np.linalg.norm(hyp_xy[None, :, :] - gt_xy[:, None, :], axis=-1)  # (G, H)
                 nearest = np.argmin(dist, axis=1)
                 for g in np.where(dist[np.arange(len(boxes)), nearest] <= VELOCITY_MATCH_M)[0]:
-                    vel_errors.append(float(np.hypot(*(hyp[nearest[g]].velocity - gt_v[g]))))
+                    track = hyp[nearest[g]]
+                    vel_errors.append(float(np.hypot(*(track.velocity - gt_v[g]))))
+                    vel_hits.append(track.hits)
+                    speed = float(np.hypot(*gt_v[g]))
+                    vel_along.append(float((track.position - gt_xy[g]) @ gt_v[g]) / speed if speed > 0 else 0.0)
                     off_heading = abs(float(wrap_angle(boxes[g, 6])))  # yaw in the ego frame
-                    vel_crossing.append(off_heading > CROSSING_MIN_ANGLE_RAD and float(np.hypot(*gt_v[g])) > CROSSING_MIN_SPEED_MPS)
+                    vel_crossing.append(off_heading > CROSSING_MIN_ANGLE_RAD and speed > CROSSING_MIN_SPEED_MPS)
             frames_scored.append(
                 FrameObjects(
                     gt_ids=boxes[:, 9].astype(int) + offset if len(boxes) else np.zeros(0, dtype=int),
@@ -123,4 +152,4 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
             )
             bar.update(1)
     bar.close()
-    return {**amota(frames_scored), "velocity_errors": velocity_errors(vel_errors, vel_crossing)}
+    return {**amota(frames_scored), "velocity_errors": velocity_errors(vel_errors, vel_crossing, vel_hits, vel_along)}

@@ -121,6 +121,8 @@ def test_cli_open_loop_writes_every_part_of_metrics_json(trained, capsys):
     assert {"AMOTA", "MOTA", "IDS"} <= set(metrics["tracking"])
     vel = metrics["tracking"]["velocity_errors"]
     assert vel["all"]["n"] >= vel["crossing"]["n"] and vel["all"]["n"] > 0
+    assert sum(b["n"] for b in vel["crossing_by_track_hits"].values()) == vel["crossing"]["n"]
+    assert vel["all"]["along_track_median_m"] is not None
     assert metrics["planning"]["L2_3s"] == pytest.approx(manifest["metrics"]["planning"]["L2_3s"], rel=1e-4)
 
 

@@ -69,3 +69,19 @@ def test_velocity_errors_summarise_all_and_crossing_pairs():
     assert out["crossing"] == {"median": 5.0, "mean": 5.0, "share_over_3": 1.0, "n": 2}
     empty = velocity_errors([], [])
     assert empty["all"]["n"] == 0 and empty["all"]["median"] is None and empty["crossing"]["n"] == 0
+    assert "crossing_by_track_hits" not in out and "along_track_median_m" not in out["all"]
+
+
+def test_velocity_errors_split_crossing_cars_by_track_age_and_report_the_lag():
+    from pipeline.open_loop import velocity_errors
+
+    out = velocity_errors([8.0, 6.0, 1.0, 0.5, 9.0], [True, True, True, True, False], hits=[2, 5, 7, 30, 1],
+                          along_track_m=[-1.0, -0.6, -0.2, 0.0, 3.0])
+    bins = out["crossing_by_track_hits"]
+    assert list(bins) == ["1-5", "6-10", "11+"]
+    assert bins["1-5"]["n"] == 2 and bins["1-5"]["median"] == 7.0 and bins["1-5"]["along_track_median_m"] == -0.8
+    assert bins["6-10"]["n"] == 1 and bins["11+"]["n"] == 1 and bins["11+"]["median"] == 0.5
+    assert out["crossing"]["along_track_median_m"] == pytest.approx(-0.4)
+    assert out["all"]["along_track_median_m"] == -0.2  # the non-crossing pair counts for "all" only
+    none = velocity_errors([1.0], [False], hits=[3], along_track_m=[0.0])["crossing_by_track_hits"]["1-5"]
+    assert none == {"median": None, "mean": None, "share_over_3": None, "n": 0, "along_track_median_m": None}
