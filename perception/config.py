@@ -16,6 +16,9 @@ from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
 
+FRAME_FUSIONS = ("sum", "concat")  # model.frame_fusion
+
+
 class ConfigError(ValueError):
     """A configuration key is unknown, has the wrong type, or is out of range."""
 
@@ -61,6 +64,18 @@ class ModelConfig:
     # 0.138 / 0.236). Seed 1 finds more cars within 10 m (recall 0.76 vs 0.59) but `full` on it
     # collided more in closed loop (0.150 vs 0.100, 80 episodes), so even stays.
     anchor_x_power: float = 1.0
+    # How the decoder combines the keypoint features it samples from the T cached frames (each
+    # frame's keypoints moved back by the query's velocity and into that frame's ego frame):
+    # "sum": one softmax over frames, points and levels and a weighted sum, so a feature no
+    # longer says which frame it came from; "concat": a softmax over points and levels per
+    # frame, and the T per-frame features, oldest first, concatenated and mapped back to C
+    # (Sparse4D's order-aware temporal fusion). Why: with the sum, a car's displacement between
+    # frames -- the one cue for its velocity that a single frame lacks -- is invisible to the
+    # head: the shipped model's velocity for crossing cars was 2 m/s where they drove 8-15 m/s.
+    # Measured (stop 25, today's data/percep, seed 0, 3,600 steps, held-out mAP): FlowAD 0.293
+    # against 0.244 with "sum", the baseline 0.238 against 0.212, but mAVE no better (3.08 vs
+    # 3.00 m/s) and both below the shipped "sum" checkpoints, so "sum" stays (README, stop 25).
+    frame_fusion: str = "sum"
 
     def validate(self) -> None:
         _check(self.image_height % 32 == 0 and self.image_width % 32 == 0, "model.image_height/width",
@@ -77,6 +92,7 @@ class ModelConfig:
         _check(self.motion_modes >= 1 and self.motion_steps >= 1, "model.motion_modes", "must be >= 1")
         _check(self.detection_range_m > 0, "model.detection_range_m", "must be > 0")
         _check(math.isfinite(self.anchor_x_power) and self.anchor_x_power > 0, "model.anchor_x_power", "must be finite and > 0")
+        _check(self.frame_fusion in FRAME_FUSIONS, "model.frame_fusion", f"must be one of {', '.join(FRAME_FUSIONS)}")
 
 
 @dataclass(frozen=True)

@@ -108,9 +108,12 @@ class DecoderLayer(nn.Module):
     optional object flow enhancement, FFN, and box/score regression."""
 
     def __init__(self, *, dim: int, num_heads: int, num_frames: int, num_learned_points: int,
-                 enhancement: bool) -> None:
+                 enhancement: bool, frame_fusion: str = "sum") -> None:
         super().__init__()
         self.T, self.Pl = num_frames, num_learned_points
+        # "concat" (ModelConfig.frame_fusion): per-frame features (B, M, T C) -> C; absent with
+        # "sum", so checkpoints from before it keep their parameter set.
+        self.frame_mix = nn.Linear(num_frames * dim, dim) if frame_fusion == "concat" else None
         self.P = len(_FIXED_POINTS) + num_learned_points
         self.norm1 = nn.LayerNorm(dim)
         self.self_attn = MultiHeadAttention(dim, num_heads)
@@ -173,10 +176,16 @@ class DecoderLayer(nn.Module):
         best, cam = score.max(dim=2)  # (B, T, M P)
         any_valid = best >= 0
         uv_sel = torch.gather(uv, 2, cam[:, :, None, :, None].expand(B, T, 1, M * P, 2)).squeeze(2)
-        w = torch.softmax(self.weights(query).reshape(B, M, T * P * NUM_LEVELS), -1).reshape(B, M, T, P, NUM_LEVELS)
+        per_frame = self.frame_mix is not None
+        # Softmax over frames, points and levels ("sum"), or over points and levels in each frame.
+        logits = self.weights(query).reshape(B, M, T, P * NUM_LEVELS) if per_frame else self.weights(query).reshape(B, M, T * P * NUM_LEVELS)
+        w = torch.softmax(logits, -1).reshape(B, M, T, P, NUM_LEVELS)
         w = w.transpose(1, 2) * any_valid.reshape(B, T, M, P, 1).to(w.dtype)  # (B, T, M, P, L)
         agg = sample_features(ctx["flat_all"], ctx["offsets"], ctx["level_hw_t"], uv_sel.reshape(B, T, M, P, 2),
-                              cam.reshape(B, T, M, P), w, num_cameras=N, image_size=(H_img, W_img))
+                              cam.reshape(B, T, M, P), w, num_cameras=N, image_size=(H_img, W_img),
+                              per_frame=per_frame)  # (B, M, C), or (B, M, T, C) per frame
+        if per_frame:
+            agg = self.frame_mix(agg.reshape(B, M, T * C))
         query = query + self.sample_proj(self.norm2(agg))
 
         if self.enhance is not None and (ctx.get("flow_tokens") is not None or flow_kv is not None):
@@ -191,15 +200,16 @@ class DecoderLayer(nn.Module):
 
 
 def sample_features(flat_all: torch.Tensor, offsets: torch.Tensor, level_hw: torch.Tensor, uv: torch.Tensor,
-                    cam: torch.Tensor, weights: torch.Tensor, *, num_cameras: int, image_size: tuple[int, int]
-                    ) -> torch.Tensor:
+                    cam: torch.Tensor, weights: torch.Tensor, *, num_cameras: int, image_size: tuple[int, int],
+                    per_frame: bool = False) -> torch.Tensor:
     """Weighted bilinear sampling of every frame and level at one camera per point, as one gather
     and one batched matrix product (align_corners=False, border padding).
 
     flat_all: (R, C) channels-last rows of all frames and levels, frame t / level l starting at
     row offsets[t, l] and laid out (B, N, h, w); level_hw (L, 2) long; uv (B, T, M, P, 2)
     [pixels]; cam (B, T, M, P); weights (B, T, M, P, L). Returns sum over frames, points, levels
-    of weight * feature: (B, M, C).
+    of weight * feature: (B, M, C); per_frame: the sum over points and levels for each frame,
+    (B, M, T, C).
     """
     B, T, M, P, _ = uv.shape
     L = level_hw.shape[0]
@@ -220,6 +230,10 @@ def sample_features(flat_all: torch.Tensor, offsets: torch.Tensor, level_hw: tor
     wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1) * weights[..., None]
     idx = base[..., None] + ys * wl[..., None] + xs  # (B, T, M, P, L, 4)
     idx = idx.permute(0, 2, 1, 3, 4, 5).reshape(-1)  # (B, M, T, P, L, 4) order
+    if per_frame:
+        vals = flat_all.index_select(0, idx).reshape(B * M * T, P * L * 4, -1)
+        wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(B * M * T, 1, P * L * 4)
+        return torch.bmm(wts, vals).reshape(B, M, T, -1)
     vals = flat_all.index_select(0, idx).reshape(B * M, T * P * L * 4, -1)
     wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(B * M, 1, T * P * L * 4)
     return torch.bmm(wts, vals).reshape(B, M, -1)

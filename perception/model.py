@@ -98,7 +98,8 @@ class FlowADModel(nn.Module):
         self.ego_embed = nn.Linear(2, C)
         self.layers = nn.ModuleList([
             DecoderLayer(dim=C, num_heads=m.num_heads, num_frames=m.num_frames,
-                         num_learned_points=m.num_learned_points, enhancement=self.enhancement)
+                         num_learned_points=m.num_learned_points, enhancement=self.enhancement,
+                         frame_fusion=m.frame_fusion)
             for _ in range(m.num_decoder_layers)])
         self.motion = MotionHead(dim=C, modes=m.motion_modes, steps=m.motion_steps)
         # Training-only dense supervision (loss.dense_weight); absent when off, so older

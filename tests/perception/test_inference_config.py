@@ -131,6 +131,8 @@ def test_unknown_keys_and_bad_values_are_named(tmp_path):
         config_from_dict({"flow": {"spatial": 1}})
     with pytest.raises(ConfigError, match=r"flow\.unit_sizes"):
         config_from_dict({"flow": {"unit_sizes": [8, 4, 2, 2]}})
+    with pytest.raises(ConfigError, match=r"model\.frame_fusion: must be one of sum, concat"):
+        config_from_dict({"model": {"frame_fusion": "mean"}})
     p = tmp_path / "x.toml"
     p.write_text("[train]\nbatchsize = 3\n")
     with pytest.raises(ConfigError, match=r"train\.batchsize"):

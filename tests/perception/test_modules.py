@@ -380,3 +380,42 @@ def test_fused_projection_cache_follows_in_place_updates_and_replaced_parameters
         assert torch.allclose(attn(x, x, x), reference(), atol=1e-6)
         attn.k = torch.nn.Linear(16, 16)  # a new module
         assert torch.allclose(attn(x, x, x), reference(), atol=1e-6)
+
+
+def test_per_frame_sampling_sums_to_the_summed_sampling():
+    # "concat" frame fusion reads the same samples as "sum", split by frame: their sum over the
+    # frames is the summed sampling, and each frame's part reads only that frame's rows.
+    from perception.heads import sample_features
+
+    torch.manual_seed(0)
+    B, T, M, P, L, N, C = 2, 3, 4, 5, 2, 6, 8
+    level_hw = torch.tensor([[8, 16], [4, 8]])
+    sizes = [B * N * int(h) * int(w) for h, w in level_hw]
+    per_frame_rows = sum(sizes)
+    offsets = torch.tensor([[t * per_frame_rows, t * per_frame_rows + sizes[0]] for t in range(T)])
+    flat = torch.randn(T * per_frame_rows, C)
+    uv = torch.rand(B, T, M, P, 2) * torch.tensor([128.0, 64.0])
+    cam = torch.randint(0, N, (B, T, M, P))
+    w = torch.rand(B, T, M, P, L)
+    kw = dict(num_cameras=N, image_size=(64, 128))
+    summed = sample_features(flat, offsets, level_hw, uv, cam, w, **kw)
+    split = sample_features(flat, offsets, level_hw, uv, cam, w, per_frame=True, **kw)
+    assert summed.shape == (B, M, C) and split.shape == (B, M, T, C)
+    assert torch.allclose(split.sum(2), summed, atol=1e-5)
+    only_last = w.clone()
+    only_last[:, :-1] = 0
+    part = sample_features(flat, offsets, level_hw, uv, cam, only_last, per_frame=True, **kw)
+    assert torch.count_nonzero(part[:, :, :-1]) == 0 and torch.allclose(part[:, :, -1], split[:, :, -1], atol=1e-5)
+
+
+def test_concat_frame_fusion_trains_and_keeps_the_sum_models_parameters(small_config, batch):
+    cfg = small_config.replace(model=dataclasses.replace(small_config.model, frame_fusion="concat"))
+    model = FlowADModel(cfg).train()
+    out = model(batch)
+    assert out["boxes"].shape == (cfg.model.num_decoder_layers, 2, cfg.model.num_queries, 10)
+    model.loss(out, batch)["total"].backward()
+    mix = model.layers[0].frame_mix
+    assert mix.in_features == cfg.model.num_frames * cfg.model.embed_dim and mix.weight.grad is not None
+    # "sum" (the default) has no frame_mix: checkpoints from before the switch load unchanged.
+    summed = {k for k in FlowADModel(small_config).state_dict()}
+    assert {k for k in model.state_dict() if "frame_mix" not in k} == summed
