@@ -178,7 +178,7 @@ class DecoderLayer(nn.Module):
         uv_sel = torch.gather(uv, 2, cam[:, :, None, :, None].expand(B, T, 1, M * P, 2)).squeeze(2)
         per_frame = self.frame_mix is not None
         # Softmax over frames, points and levels ("sum"), or over points and levels in each frame.
-        logits = self.weights(query).reshape(B, M, T, P * NUM_LEVELS) if per_frame else self.weights(query).reshape(B, M, T * P * NUM_LEVELS)
+        logits = self.weights(query).reshape(B, M, T if per_frame else 1, -1)
         w = torch.softmax(logits, -1).reshape(B, M, T, P, NUM_LEVELS)
         w = w.transpose(1, 2) * any_valid.reshape(B, T, M, P, 1).to(w.dtype)  # (B, T, M, P, L)
         agg = sample_features(ctx["flat_all"], ctx["offsets"], ctx["level_hw_t"], uv_sel.reshape(B, T, M, P, 2),
@@ -230,13 +230,10 @@ def sample_features(flat_all: torch.Tensor, offsets: torch.Tensor, level_hw: tor
     wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1) * weights[..., None]
     idx = base[..., None] + ys * wl[..., None] + xs  # (B, T, M, P, L, 4)
     idx = idx.permute(0, 2, 1, 3, 4, 5).reshape(-1)  # (B, M, T, P, L, 4) order
-    if per_frame:
-        vals = flat_all.index_select(0, idx).reshape(B * M * T, P * L * 4, -1)
-        wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(B * M * T, 1, P * L * 4)
-        return torch.bmm(wts, vals).reshape(B, M, T, -1)
-    vals = flat_all.index_select(0, idx).reshape(B * M, T * P * L * 4, -1)
-    wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(B * M, 1, T * P * L * 4)
-    return torch.bmm(wts, vals).reshape(B, M, -1)
+    groups = B * M * (T if per_frame else 1)  # one weighted sum per query (and frame)
+    vals = flat_all.index_select(0, idx).reshape(groups, -1, flat_all.shape[1])
+    wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(groups, 1, -1)
+    return torch.bmm(wts, vals).reshape(B, M, T, -1) if per_frame else torch.bmm(wts, vals).reshape(B, M, -1)
 
 
 def relative_transforms(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,8 +35,9 @@ def velocity_errors(errors: list[float], crossing: list[bool], hits: list[int] |
     cars' summary per bin of TRACK_HITS_BINS ("1-5", "6-10", "11+"). Why: a young track's
     velocity is still the detector's, an old one's comes from the positions, and the two fail
     differently. along_track_m: the track's position minus the car's, along the car's true
-    direction [m] (negative: behind); gives `along_track_median_m` for all and for crossing
-    pairs -- a track that underestimates a car's speed trails it."""
+    direction [m] (negative: behind; NaN for a standing car, which has no direction, and left
+    out); gives `along_track_median_m` for all and for crossing pairs -- a track that
+    underestimates a car's speed trails it."""
     e = np.asarray(errors, dtype=float)
     c = np.asarray(crossing, dtype=bool)
     a = None if along_track_m is None else np.asarray(along_track_m, dtype=float)
@@ -48,14 +49,15 @@ def velocity_errors(errors: list[float], crossing: list[bool], hits: list[int] |
         else:
             out = {"median": float(np.median(x)), "mean": float(np.mean(x)), "share_over_3": float(np.mean(x > 3.0)), "n": int(x.size)}
         if a is not None:
-            out["along_track_median_m"] = float(np.median(a[mask])) if x.size else None
+            along = a[mask][np.isfinite(a[mask])]
+            out["along_track_median_m"] = float(np.median(along)) if along.size else None
         return out
 
     result = {"all": part(np.ones(e.shape, dtype=bool)), "crossing": part(c)}
     if hits is not None:
         h = np.asarray(hits, dtype=int)
         result["crossing_by_track_hits"] = {
-            f"{lo}+" if hi is None else f"{lo}-{hi}": part(c & (h >= lo) & ((h <= hi) if hi is not None else True))
+            f"{lo}+" if hi is None else f"{lo}-{hi}": part(c & (h >= lo) & (h <= (np.inf if hi is None else hi)))
             for lo, hi in TRACK_HITS_BINS}
     return result
 
@@ -138,7 +140,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
                     vel_errors.append(float(np.hypot(*(track.velocity - gt_v[g]))))
                     vel_hits.append(track.hits)
                     speed = float(np.hypot(*gt_v[g]))
-                    vel_along.append(float((track.position - gt_xy[g]) @ gt_v[g]) / speed if speed > 0 else 0.0)
+                    vel_along.append(float((track.position - gt_xy[g]) @ gt_v[g]) / speed if speed > 0 else np.nan)
                     off_heading = abs(float(wrap_angle(boxes[g, 6])))  # yaw in the ego frame
                     vel_crossing.append(off_heading > CROSSING_MIN_ANGLE_RAD and speed > CROSSING_MIN_SPEED_MPS)
             frames_scored.append(

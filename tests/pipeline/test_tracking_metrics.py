@@ -85,3 +85,7 @@ def test_velocity_errors_split_crossing_cars_by_track_age_and_report_the_lag():
     assert out["all"]["along_track_median_m"] == -0.2  # the non-crossing pair counts for "all" only
     none = velocity_errors([1.0], [False], hits=[3], along_track_m=[0.0])["crossing_by_track_hits"]["1-5"]
     assert none == {"median": None, "mean": None, "share_over_3": None, "n": 0, "along_track_median_m": None}
+    # A standing car has no direction (NaN): its velocity error counts, its lag is left out.
+    standing = velocity_errors([1.0, 2.0], [False, False], along_track_m=[float("nan"), -0.5])["all"]
+    assert standing["n"] == 2 and standing["along_track_median_m"] == -0.5
+    assert velocity_errors([1.0], [False], along_track_m=[float("nan")])["all"]["along_track_median_m"] is None
