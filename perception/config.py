@@ -64,6 +64,22 @@ class ModelConfig:
     # 0.138 / 0.236). Seed 1 finds more cars within 10 m (recall 0.76 vs 0.59) but `full` on it
     # collided more in closed loop (0.150 vs 0.100, 80 episodes), so even stays.
     anchor_x_power: float = 1.0
+    # Extra anchor columns on each side of the lane columns, evenly spaced from anchor_y_range_m
+    # (exclusive) to 0.9 detection range (inclusive), on the rows at x >= 0 (the crossing traffic
+    # the planner must see is ahead, and training time grows about linearly with the queries),
+    # velocity 0 (a car out there may drive any way); model.num_queries must hold them; 0 = off.
+    # Why: every query starts within +-anchor_y_range_m, and cars farther out sideways -- the
+    # crossing cars at a junction ahead -- were rarely found (shipped model, held-out recall of
+    # crossing cars at score 0.3: 0.86 within 6 m aside, 0.53 at 12-20 m, 0.26 at 20-35 m), and
+    # `full` entered a junction in front of a car it first saw 7 m away (intersection-straight, seed
+    # 110). Measured (stop 26, today's data/percep, seed 0, held-out; 2 columns = +-28.5 and +-45 m,
+    # 65 queries): from scratch (3,600 steps) mAP 0.317 against 0.244 without, cars ahead and more
+    # than 12 m aside found 0.28 / 0.32 (30-50 m / nearer) against 0.12 / 0.20; but warm-started
+    # from the shipped model (1,200 steps, `egoflow train --init-from`) 0.371 against 0.381 for the
+    # same fine-tune without, 0.32 / 0.47 against 0.41 / 0.53, minFDE 4.81 against 4.30 m, and
+    # `full` on seeds 130-139 crashed in 6 of 80 episodes, as with the shipped model (9 of 80 with
+    # the fine-tune without). So off.
+    side_anchor_columns: int = 0
     # How the decoder combines the keypoint features it samples from the T cached frames (each
     # frame's keypoints moved back by the query's velocity and into that frame's ego frame):
     # "sum": one softmax over frames, points and levels and a weighted sum, so a feature no
@@ -86,8 +102,12 @@ class ModelConfig:
         _check(len(self.backbone_channels) == 5, "model.backbone_channels", "needs 5 entries (stem + 4 stages)")
         _check(self.num_frames >= 1, "model.num_frames", "must be >= 1")
         _check(self.num_queries >= 1, "model.num_queries", "must be >= 1")
-        _check(self.anchor_grid[0] * self.anchor_grid[1] <= self.num_queries, "model.anchor_grid",
-               "more anchors than model.num_queries")
+        _check(self.side_anchor_columns >= 0, "model.side_anchor_columns", "must be >= 0")
+        forward_rows = (self.anchor_grid[0] + 1) // 2  # rows at x >= 0 (rows are symmetric about 0)
+        _check(self.anchor_grid[0] * self.anchor_grid[1] + 2 * self.side_anchor_columns * forward_rows <= self.num_queries,
+               "model.anchor_grid", "more anchors (with model.side_anchor_columns) than model.num_queries")
+        _check(self.side_anchor_columns == 0 or self.anchor_y_range_m < 0.9 * self.detection_range_m,
+               "model.side_anchor_columns", "needs model.anchor_y_range_m below 0.9 model.detection_range_m")
         _check(self.num_decoder_layers >= 1, "model.num_decoder_layers", "must be >= 1")
         _check(self.motion_modes >= 1 and self.motion_steps >= 1, "model.motion_modes", "must be >= 1")
         _check(self.detection_range_m > 0, "model.detection_range_m", "must be > 0")

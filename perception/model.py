@@ -113,7 +113,9 @@ class FlowADModel(nn.Module):
         `anchor_grid[1]` columns along y over +-anchor_y_range_m (with the default 7 columns over
         +-12 m these sit on the lane centres -12, -8, ..., 12 m around the ego); remaining
         queries random; with `anchor_stagger` odd rows sit half a column to the left (between the
-        lanes, from -range - half a column to range - half a column).
+        lanes, from -range - half a column to range - half a column); `side_anchor_columns`
+        more columns per side out to 0.9 detection range on the rows at x >= 0, standing
+        (velocity 0).
         Velocity starts at `anchor_speed_mps` forward (traffic drives with the ego)."""
         m = self.config.model
         gx, gy = m.anchor_grid
@@ -126,6 +128,14 @@ class FlowADModel(nn.Module):
             # Odd rows half a column to the left: -range - half .. range - half.
             grid[1::2, :, 1] = ys - float(ys[1] - ys[0]) / 2
         grid = grid.reshape(-1, 2)
+        lane_anchors = grid.shape[0]
+        if m.side_anchor_columns:
+            far = 0.9 * m.detection_range_m
+            k = torch.arange(1, m.side_anchor_columns + 1, dtype=torch.float32)
+            side_y = m.anchor_y_range_m + k * (far - m.anchor_y_range_m) / m.side_anchor_columns
+            side_y = torch.cat([-side_y.flip(0), side_y])
+            ahead = xs[gx // 2:]  # the rows at x >= 0: the crossing traffic that matters is ahead, and each query costs time
+            grid = torch.cat([grid, torch.stack(torch.meshgrid(ahead, side_y, indexing="ij"), -1).reshape(-1, 2)])
         extra = m.num_queries - grid.shape[0]
         rnd = (torch.rand(extra, 2, generator=g) * 2 - 1) * torch.tensor([m.detection_range_m, m.anchor_y_range_m])
         xy = torch.cat([grid, rnd])
@@ -135,6 +145,7 @@ class FlowADModel(nn.Module):
         boxes[:, 3:6] = torch.tensor([5.0, 2.0, 1.5]).log()
         boxes[:, 7] = 1.0
         boxes[:, 8] = m.anchor_speed_mps
+        boxes[lane_anchors:grid.shape[0], 8] = 0.0  # side anchors: no direction assumed
         return boxes
 
     def anchor_columns(self) -> tuple[float, float] | None:
@@ -646,6 +657,44 @@ def load_checkpoint(path: str | Path, config: PerceptionConfig | None = None, *,
     model.load_state_dict(sd)
     model.eval()
     return model, extra
+
+
+# Config keys a warm start may change: the query set only (new queries start fresh).
+WARM_START_KEYS = ("model.num_queries", "model.side_anchor_columns")
+# Parameters indexed by query (dim 0): a warm start copies the lane-grid rows, the rest start fresh.
+_QUERY_PARAMETERS = ("query_embed", "init_boxes")
+
+
+def warm_start(model: FlowADModel, checkpoint: str | Path) -> dict[str, Any]:
+    """Load a trained checkpoint's weights into `model`, whose config may differ from the
+    checkpoint's in WARM_START_KEYS only (e.g. side anchors added to a shipped model); any other
+    model or flow difference is a CheckpointError naming the keys. Every parameter is copied but
+    the query-indexed ones (_QUERY_PARAMETERS), of which the lane-grid anchors' rows
+    (anchor_grid[0] x anchor_grid[1], laid out the same in both) are copied and the rest keep
+    `model`'s fresh initialisation. Returns {checkpoint, sha256, fresh_queries} for the run's
+    record. Why: retraining from scratch lands anywhere in a wide range (seed 0 of one recipe:
+    0.244-0.338 held-out mAP depending on the recording), so a change to the queries is best
+    measured on the shipped weights."""
+    import hashlib
+
+    trained, _ = load_checkpoint(checkpoint)
+    diff = [k for k in _diff_dicts(model.config.to_dict(), trained.config.to_dict())
+            if k.split(".")[0] in ("model", "flow") and k not in WARM_START_KEYS]
+    if diff:
+        raise CheckpointError(f"--init-from {checkpoint} was trained with a different model: {', '.join(diff)} "
+                              f"(a warm start may change only {', '.join(WARM_START_KEYS)})")
+    src = trained.state_dict()
+    own = model.state_dict()
+    lane = model.config.model.anchor_grid[0] * model.config.model.anchor_grid[1]
+    with torch.no_grad():
+        for name, value in own.items():
+            if name in _QUERY_PARAMETERS:
+                value[:lane] = src[name][:lane]
+            else:
+                value.copy_(src[name])
+    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
+    return {"checkpoint": str(checkpoint), "sha256": digest,
+            "fresh_queries": model.config.model.num_queries - lane}
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from perception.config import PerceptionConfig, load_config, normalised_config_dict
 from perception.dataset import open_dataset
-from perception.model import CheckpointError, FlowADModel, count_parameters, save_checkpoint
+from perception.model import CheckpointError, FlowADModel, count_parameters, save_checkpoint, warm_start
 
 
 def seed_everything(seed: int) -> None:
@@ -81,20 +81,22 @@ def plot_losses(csv_path: Path, png_path: Path) -> None:
 
 def train(data_dir: str | Path, config: PerceptionConfig, out_dir: str | Path, epochs: int = 3, seed: int = 0,
           threads: int = 2, *, max_steps: int | None = None, resume: bool = True, progress: bool = True,
-          command: str | None = None, extra_data: tuple[str | Path, ...] = ()) -> dict[str, Any]:
+          command: str | None = None, extra_data: tuple[str | Path, ...] = (),
+          init_from: str | Path | None = None) -> dict[str, Any]:
     """Train and return a summary {steps, epochs, wall_s, final_losses, train_frames, val_frames, ...}.
 
     data_dir: a dataset written by `egoflow collect`; out_dir: where losses.csv/png, last.pt and
     model.pt go; epochs: passes over the training episodes (max_steps caps the total); seed: all
     random choices; threads: torch CPU threads; extra_data: more datasets whose every episode is
-    training data (data_dir's held-out split is unchanged).
+    training data (data_dir's held-out split is unchanged); init_from: a trained checkpoint whose
+    weights the run starts from (`perception.model.warm_start`: the config may add queries).
     """
     # Denormal floats late in training slow CPU kernels many-fold; flushing them is process-wide
     # processor state, so it is switched back off when training ends.
     torch.set_flush_denormal(True)
     try:
         return _train(data_dir, config, out_dir, epochs, seed, threads, max_steps=max_steps, resume=resume,
-                      progress=progress, command=command, extra_data=tuple(extra_data))
+                      progress=progress, command=command, extra_data=tuple(extra_data), init_from=init_from)
     finally:
         torch.set_flush_denormal(False)
 
@@ -106,7 +108,7 @@ def training_data_identity(data_dir: str | Path, extra_data=()) -> dict[str, Any
 
 
 def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resume, progress, command,
-           extra_data=()) -> dict[str, Any]:
+           extra_data=(), init_from=None) -> dict[str, Any]:
     torch.set_num_threads(threads)
     seed_everything(seed)
     tc = config.train
@@ -115,7 +117,6 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
     if len(train_ds) == 0:
         raise ValueError(f"{data_dir}: no training frames after the episode split")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)  # only once the data is known good
     gen = torch.Generator().manual_seed(seed)
     loader = DataLoader(train_ds, batch_size=tc.batch_size, shuffle=True, generator=gen, drop_last=False,
                         num_workers=0)
@@ -124,6 +125,12 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
 
     data_identity = training_data_identity(data_dir, extra_data)
     model = FlowADModel(config)
+    # Before the optimizer exists (it holds the parameters, not copies) and before a resume,
+    # which overwrites the weights with the run's own and checks the warm start was the same.
+    warm = warm_start(model, init_from) if init_from is not None else None
+    if warm is not None:
+        data_identity = {**data_identity, "init_from": warm["sha256"]}
+    out.mkdir(parents=True, exist_ok=True)  # only once the data (and the warm start) are known good
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, total, tc.warmup_steps))
     step, start_epoch = 0, 0
@@ -133,7 +140,8 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
         if normalised_config_dict(blob.get("config")) != config.to_dict():
             raise CheckpointError(f"{state_path} was written with a different config; use a new --out or the same config")
         if blob.get("data") is not None and blob["data"] != data_identity:
-            raise CheckpointError(f"{state_path} was trained on other data ({blob['data']}); use a new --out or the same data")
+            raise CheckpointError(f"{state_path} was trained on other data or from another --init-from ({blob['data']}); "
+                                  "use a new --out or the same data and --init-from")
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         sched.load_state_dict(blob["scheduler"])
@@ -223,7 +231,7 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
         "final_losses": last_losses, "train_frames": len(train_ds), "val_frames": len(val_ds),
         "train_episodes": [e.name for e in train_ds.episodes], "val_episodes": [e.name for e in val_ds.episodes],
         "parameters": count_parameters(model), "data_dir": str(data_dir),
-        "extra_data": [str(d) for d in extra_data], "split_seed": tc.split_seed,
+        "extra_data": [str(d) for d in extra_data], "split_seed": tc.split_seed, "init_from": warm,
         # The rig the images were rendered with: a stack must render the same views to use the model.
         "camera": manifest.get("camera"),
         "command": command or " ".join(sys.argv),

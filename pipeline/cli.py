@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a shared 2-core machine)")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    tr.add_argument("--init-from", type=Path, default=None, metavar="CHECKPOINT",
+                    help="start from a trained model's weights (its config may differ in model.num_queries / model.side_anchor_columns only)")
     tr.add_argument("--no-progress", action="store_true")
 
     ol = sub.add_parser("open-loop", help="open-loop perception metrics of a checkpoint on held-out episodes")
@@ -206,11 +208,13 @@ def _train(args) -> int:
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1; got {args.threads}")
     _require_datasets(args.data, args.extra_data)
+    if args.init_from is not None and not args.init_from.is_file():
+        raise ValueError(f"--init-from {args.init_from}: no such file")
     config = apply_overrides(load_config(args.config), list(args.set))
     kwargs = {} if args.epochs is None else {"epochs": args.epochs}
     summary = train(args.data, config, args.out, seed=args.seed, threads=args.threads, max_steps=args.max_steps,
                     progress=not args.no_progress, command="egoflow " + " ".join(args.argv),
-                    extra_data=args.extra_data, **kwargs)
+                    extra_data=args.extra_data, init_from=args.init_from, **kwargs)
     print(f"trained {summary.get('steps')} steps in {summary.get('wall_s', 0):.0f} s -> {args.out / 'model.pt'}")
     return 0
 

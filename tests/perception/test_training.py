@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -246,3 +247,47 @@ def test_interrupted_training_resumes_to_the_same_weights(synthetic_dir, small_c
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
     steps = [int(r.split(",")[0]) for r in (tmp_path / "cut" / "losses.csv").read_text().strip().splitlines()[1:]]
     assert steps == list(range(1, 8))
+
+
+def test_warm_start_adds_side_anchors_to_a_trained_model(synthetic_dir, small_config, tmp_path):
+    base = tmp_path / "base"
+    train(synthetic_dir, small_config, base, epochs=1, seed=0, threads=1, max_steps=2, progress=False)
+    trained, _ = load_checkpoint(base / "model.pt")
+    # anchor_grid (4, 3): 12 lane anchors; one side column each side on the 2 forward rows: 4 more.
+    wide = small_config.replace(model=dataclasses.replace(small_config.model, side_anchor_columns=1, num_queries=16))
+    out = tmp_path / "wide"
+    s = train(synthetic_dir, wide, out, epochs=1, seed=0, threads=1, max_steps=2, progress=False, init_from=base / "model.pt")
+    assert s["init_from"]["fresh_queries"] == 4 and len(s["init_from"]["sha256"]) == 64
+    # Before any step the copied weights are the trained ones; the new queries' rows are fresh.
+    from perception.model import warm_start
+    fresh = FlowADModel(wide)
+    before = {k: v.clone() for k, v in fresh.state_dict().items()}
+    warm_start(fresh, base / "model.pt")
+    after, src = fresh.state_dict(), trained.state_dict()
+    for name, value in after.items():
+        if name in ("query_embed", "init_boxes"):
+            assert torch.equal(value[:12], src[name]) and torch.equal(value[12:], before[name][12:])
+        else:
+            assert torch.equal(value, src[name]), name
+    # Resuming the run from another starting point would mix two runs.
+    with pytest.raises(CheckpointError, match="init-from"):
+        train(synthetic_dir, wide, out, epochs=1, seed=0, threads=1, max_steps=3, progress=False)
+    # Any other model change is refused, naming the key.
+    other = wide.replace(model=dataclasses.replace(wide.model, embed_dim=32))
+    with pytest.raises(CheckpointError, match="model.embed_dim"):
+        train(synthetic_dir, other, tmp_path / "other", epochs=1, seed=0, threads=1, max_steps=1, progress=False,
+              init_from=base / "model.pt")
+
+
+def test_train_cli_names_a_bad_init_from(synthetic_dir, tmp_path, capsys):
+    from pipeline.cli import main
+
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    for path, needle in ((tmp_path / "missing.pt", "--init-from .*missing.pt: no such file"), (corrupt, "corrupt.pt is unreadable")):
+        out = tmp_path / "out"
+        rc = main(["train", "--data", str(synthetic_dir), "--config", "configs/perception/flowad.toml", "--out", str(out),
+                   "--max-steps", "1", "--no-progress", "--init-from", str(path)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc != 0 and len(err) == 1 and re.search(needle, err[0]), err
+        assert not out.exists(), "nothing may be written on a bad --init-from"
