@@ -18,7 +18,7 @@ from tqdm import tqdm
 from perception.dataset import ClipDataset, read_manifest, split_episodes
 from perception.inference import FlowADPerception, fixed_partition_like
 from perception.metrics import (FrameDetections, detection_metrics, lateral_column_bias, motion_metrics, range_bias_by_range,
-                                recall_by_range)
+                                recall_by_lateral_offset, recall_by_range)
 from perception.model import FlowADModel, load_checkpoint
 
 
@@ -85,7 +85,8 @@ def evaluate(model: FlowADModel, data_dir: str | Path, *, split: str = "val", se
 
 
 def _diagnostics(frames: list[FrameDetections], columns: tuple[float, float] | None) -> dict[str, Any]:
-    out: dict[str, Any] = {"recall_by_range": recall_by_range(frames), "range_bias_by_range": range_bias_by_range(frames)}
+    out: dict[str, Any] = {"recall_by_range": recall_by_range(frames), "range_bias_by_range": range_bias_by_range(frames),
+                           "recall_by_lateral_offset": recall_by_lateral_offset(frames)}
     if columns is not None:
         out["lateral_column_bias"] = lateral_column_bias(frames, columns[0], column_origin_m=columns[1])
     return out

@@ -303,6 +303,43 @@ def range_bias_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[fl
     return out
 
 
+CROSSING_MIN_ANGLE_RAD = 0.5  # cars heading this far off the ego's heading ...
+CROSSING_MIN_SPEED_MPS = 2.0  # ... and moving: crossing (or oncoming) traffic
+
+
+def recall_by_lateral_offset(frames: list[FrameDetections], *, lateral_bins_m: tuple[float, ...] = (0.0, 6.0, 12.0, 20.0, 35.0, 50.0),
+                             max_range_m: float = 50.0, score_threshold: float = 0.3,
+                             match_radius_m: float = 2.0) -> dict[str, Any]:
+    """How often a ground-truth car within max_range_m [m] is found, by its ego-frame lateral
+    offset |y| [m], for crossing cars (heading more than CROSSING_MIN_ANGLE_RAD off the ego's,
+    faster than CROSSING_MIN_SPEED_MPS) and for the others apart. Matching as recall_by_range.
+    Returns {"crossing" | "along": {"<lo>-<hi> m": {n, recall}}} and the matching parameters.
+    Why: the detector's queries start within +-anchor_y_range_m of the ego, and the cars beyond
+    -- the traffic crossing a junction ahead -- are the ones `full` met too late. A diagnostic,
+    not a metrics.md metric."""
+    rows: list[tuple[float, bool, bool]] = []  # (|y|, crossing, found)
+    for f in frames:
+        gt = f.gt_boxes[_in_range(f.gt_boxes, max_range_m)] if len(f.gt_boxes) else f.gt_boxes
+        if not len(gt):
+            continue
+        pred = f.pred_boxes[f.pred_scores >= score_threshold]
+        found = np.zeros(len(gt), bool)
+        for g, _, _ in _greedy_centre_pairs(gt, pred, match_radius_m):
+            found[g] = True
+        off = np.abs((gt[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+        crossing = (off > CROSSING_MIN_ANGLE_RAD) & (np.hypot(gt[:, 7], gt[:, 8]) > CROSSING_MIN_SPEED_MPS)
+        rows.extend(zip(np.abs(gt[:, 1]).tolist(), crossing.tolist(), found.tolist()))
+    arr = np.asarray(rows, float).reshape(-1, 3)
+    out: dict[str, Any] = {"score_threshold": score_threshold, "match_radius_m": match_radius_m, "max_range_m": max_range_m}
+    for name, group in (("crossing", arr[:, 1] > 0.5), ("along", arr[:, 1] < 0.5)):
+        part = {}
+        for bin_name, m in _range_bins(arr[:, 0], lateral_bins_m):
+            m = m & group
+            part[bin_name] = {"n": int(m.sum()), "recall": float(arr[m, 2].mean()) if m.any() else None}
+        out[name] = part
+    return out
+
+
 def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0, 50.0),
                     score_threshold: float = 0.3, match_radius_m: float = 2.0) -> dict[str, Any]:
     """How often a ground-truth car is found, by its range from the ego. Per frame, each truth is

@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+# The crossing traffic (heading off the ego's, moving): one definition for detection and tracking.
+from perception.metrics import CROSSING_MIN_ANGLE_RAD, CROSSING_MIN_SPEED_MPS
 from pipeline.tracker import Tracker, TrackerConfig, TrackerState, wrap_angle
 from pipeline.tracking_metrics import FrameObjects, amota
 
 RANGE_M = 50.0
 VELOCITY_MATCH_M = 2.0  # a ground-truth car's velocity is scored against the nearest track within this [m]
-CROSSING_MIN_ANGLE_RAD = 0.5  # cars heading this far off the ego's heading ...
-CROSSING_MIN_SPEED_MPS = 2.0  # ... and moving: crossing (or oncoming) traffic
 
 
 TRACK_HITS_BINS = ((1, 5), (6, 10), (11, None))  # track matches so far, for velocity_errors' crossing_by_track_hits

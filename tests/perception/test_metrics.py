@@ -139,6 +139,32 @@ def test_recall_by_range_counts_each_truth_once_per_range_bin():
     assert edge["30-50 m"] == {"n": 1, "recall": 0.0, "centre_error_median_m": None}
 
 
+def test_recall_by_lateral_offset_splits_crossing_from_along_traffic():
+    from perception.metrics import recall_by_lateral_offset
+
+    def box(x, y, yaw=0.0, vx=0.0, vy=0.0):
+        return [x, y, 0.75, 5, 2, 1.5, yaw, vx, vy]
+
+    gt = np.array([
+        box(10, 0, vx=20),                # along, in the ego's lane: found
+        box(20, 8, vx=20),                # along, 8 m aside: missed
+        box(25, -30, yaw=1.57, vy=8),     # crossing, 30 m to the left: found 1 m off
+        box(30, 15, yaw=-1.57, vy=-8),    # crossing, 15 m to the right: only a faint detection
+        box(5, 14, yaw=1.57, vy=1.0),     # across but standing (1 m/s): along traffic
+        box(40, 40, yaw=1.57, vy=8),      # 56.6 m away: beyond the range, not counted
+    ])
+    pred = np.array([box(10, 0.5), box(25, -29), box(30, 15), box(40, 40)])
+    res = recall_by_lateral_offset([FrameDetections(pred, np.array([0.9, 0.9, 0.1, 0.9]), gt)])
+    assert res["along"]["0-6 m"] == {"n": 1, "recall": 1.0}
+    assert res["along"]["6-12 m"] == {"n": 1, "recall": 0.0}
+    assert res["along"]["12-20 m"] == {"n": 1, "recall": 0.0}
+    assert res["crossing"]["12-20 m"] == {"n": 1, "recall": 0.0}
+    assert res["crossing"]["20-35 m"] == {"n": 1, "recall": 1.0}
+    assert res["crossing"]["0-6 m"] == {"n": 0, "recall": None}
+    assert sum(b["n"] for part in ("along", "crossing") for b in res[part].values()) == 5
+    assert (res["score_threshold"], res["match_radius_m"], res["max_range_m"]) == (0.3, 2.0, 50.0)
+
+
 def test_range_bias_by_range_signs_the_radial_error_per_truth_range_bin():
     from perception.metrics import range_bias_by_range
 

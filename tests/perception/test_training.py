@@ -132,7 +132,7 @@ def test_train_resume_and_evaluate(synthetic_dir, small_config, tmp_path):
     for key in ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE"):
         assert key in metrics["detection"] and np.isfinite(metrics["detection"][key])
     assert set(("minADE", "minFDE", "MR")) <= set(metrics["motion"])
-    assert {"recall_by_range", "range_bias_by_range"} <= set(metrics["diagnostics"])
+    assert {"recall_by_range", "range_bias_by_range", "recall_by_lateral_offset"} <= set(metrics["diagnostics"])
     assert res["eval"]["episodes"] == [e.name for e in open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0)[1].episodes]
 
 
