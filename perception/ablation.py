@@ -88,7 +88,8 @@ def _train_or_reuse(data_dir: Path, cfg: PerceptionConfig, run_dir: Path, seed: 
         blob = torch.load(model_path, map_location="cpu", weights_only=False)
         same_data = summary.get("data_dir") is not None and training_data_identity(
             summary["data_dir"], summary.get("extra_data", [])) == training_data_identity(data_dir, extra_data)
-        if summary.get("steps") == steps and summary.get("seed") == seed \
+        # A warm-started run (egoflow train --init-from) is not a row's training from scratch.
+        if summary.get("steps") == steps and summary.get("seed") == seed and summary.get("init_from") is None \
                 and normalised_config_dict(blob.get("config")) == cfg.to_dict() and same_data:
             summary["reused"] = True
             return summary

@@ -73,12 +73,13 @@ class ModelConfig:
     # crossing cars at score 0.3: 0.86 within 6 m aside, 0.53 at 12-20 m, 0.26 at 20-35 m), and
     # `full` entered a junction in front of a car it first saw 7 m away (intersection-straight, seed
     # 110). Measured (stop 26, today's data/percep, seed 0, held-out; 2 columns = +-28.5 and +-45 m,
-    # 65 queries): from scratch (3,600 steps) mAP 0.317 against 0.244 without, cars ahead and more
-    # than 12 m aside found 0.28 / 0.32 (30-50 m / nearer) against 0.12 / 0.20; but warm-started
-    # from the shipped model (1,200 steps, `egoflow train --init-from`) 0.371 against 0.381 for the
-    # same fine-tune without, 0.32 / 0.47 against 0.41 / 0.53, minFDE 4.81 against 4.30 m, and
-    # `full` on seeds 130-139 crashed in 6 of 80 episodes, as with the shipped model (9 of 80 with
-    # the fine-tune without). So off.
+    # 65 queries; 6 of the 16 lie beyond 50 m, where cars come from but are not scored): from
+    # scratch (3,600 steps) mAP 0.317 against 0.244 without, cars ahead and more than 12 m aside
+    # found 0.28 / 0.32 (30-50 m / nearer) against 0.12 / 0.20; but warm-started from the shipped
+    # model (1,200 steps, `egoflow train --init-from`) 0.371 against 0.381 for the same fine-tune
+    # without, 0.32 / 0.47 against 0.41 / 0.53, minFDE 4.81 against 4.30 m, and `full` on seeds
+    # 130-139 crashed in 6 of 80 episodes, as with the shipped model (9 of 80 with the fine-tune
+    # without). So off.
     side_anchor_columns: int = 0
     # How the decoder combines the keypoint features it samples from the T cached frames (each
     # frame's keypoints moved back by the query's velocity and into that frame's ego frame):
@@ -104,8 +105,10 @@ class ModelConfig:
         _check(self.num_queries >= 1, "model.num_queries", "must be >= 1")
         _check(self.side_anchor_columns >= 0, "model.side_anchor_columns", "must be >= 0")
         forward_rows = (self.anchor_grid[0] + 1) // 2  # rows at x >= 0 (rows are symmetric about 0)
-        _check(self.anchor_grid[0] * self.anchor_grid[1] + 2 * self.side_anchor_columns * forward_rows <= self.num_queries,
-               "model.anchor_grid", "more anchors (with model.side_anchor_columns) than model.num_queries")
+        lane, side = self.anchor_grid[0] * self.anchor_grid[1], 2 * self.side_anchor_columns * forward_rows
+        _check(lane + side <= self.num_queries, "model.anchor_grid",
+               f"more anchors (with model.side_anchor_columns) than model.num_queries: {lane} lane + {side} side "
+               f"anchors need {lane + side} queries, model.num_queries is {self.num_queries}")
         _check(self.side_anchor_columns == 0 or self.anchor_y_range_m < 0.9 * self.detection_range_m,
                "model.side_anchor_columns", "needs model.anchor_y_range_m below 0.9 model.detection_range_m")
         _check(self.num_decoder_layers >= 1, "model.num_decoder_layers", "must be >= 1")

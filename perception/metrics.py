@@ -307,12 +307,19 @@ CROSSING_MIN_ANGLE_RAD = 0.5  # cars heading this far off the ego's heading ...
 CROSSING_MIN_SPEED_MPS = 2.0  # ... and moving: crossing (or oncoming) traffic
 
 
+def is_crossing(yaw_offset, speed):
+    """Crossing (or oncoming) traffic: heading more than CROSSING_MIN_ANGLE_RAD off the ego's
+    (yaw_offset [rad], any wrap) and faster than CROSSING_MIN_SPEED_MPS (speed [m/s]). Arrays
+    or floats; the one definition the detection and tracking diagnostics share."""
+    off = np.abs((np.asarray(yaw_offset, dtype=float) + np.pi) % (2 * np.pi) - np.pi)
+    return (off > CROSSING_MIN_ANGLE_RAD) & (np.asarray(speed, dtype=float) > CROSSING_MIN_SPEED_MPS)
+
+
 def recall_by_lateral_offset(frames: list[FrameDetections], *, lateral_bins_m: tuple[float, ...] = (0.0, 6.0, 12.0, 20.0, 35.0, 50.0),
                              max_range_m: float = 50.0, score_threshold: float = 0.3,
                              match_radius_m: float = 2.0) -> dict[str, Any]:
     """How often a ground-truth car within max_range_m [m] is found, by its ego-frame lateral
-    offset |y| [m], for crossing cars (heading more than CROSSING_MIN_ANGLE_RAD off the ego's,
-    faster than CROSSING_MIN_SPEED_MPS) and for the others apart. Matching as recall_by_range.
+    offset |y| [m], for crossing (and oncoming) cars (`is_crossing`) and for the others apart. Matching as recall_by_range.
     Returns {"crossing" | "along": {"<lo>-<hi> m": {n, recall}}} and the matching parameters.
     Why: the detector's queries start within +-anchor_y_range_m of the ego, and the cars beyond
     -- the traffic crossing a junction ahead -- are the ones `full` met too late. A diagnostic,
@@ -326,8 +333,7 @@ def recall_by_lateral_offset(frames: list[FrameDetections], *, lateral_bins_m: t
         found = np.zeros(len(gt), bool)
         for g, _, _ in _greedy_centre_pairs(gt, pred, match_radius_m):
             found[g] = True
-        off = np.abs((gt[:, 6] + np.pi) % (2 * np.pi) - np.pi)
-        crossing = (off > CROSSING_MIN_ANGLE_RAD) & (np.hypot(gt[:, 7], gt[:, 8]) > CROSSING_MIN_SPEED_MPS)
+        crossing = is_crossing(gt[:, 6], np.hypot(gt[:, 7], gt[:, 8]))
         rows.extend(zip(np.abs(gt[:, 1]).tolist(), crossing.tolist(), found.tolist()))
     arr = np.asarray(rows, float).reshape(-1, 3)
     out: dict[str, Any] = {"score_threshold": score_threshold, "match_radius_m": match_radius_m, "max_range_m": max_range_m}

@@ -145,7 +145,7 @@ class FlowADModel(nn.Module):
         boxes[:, 3:6] = torch.tensor([5.0, 2.0, 1.5]).log()
         boxes[:, 7] = 1.0
         boxes[:, 8] = m.anchor_speed_mps
-        boxes[lane_anchors:grid.shape[0], 8] = 0.0  # side anchors: no direction assumed
+        boxes[lane_anchors:grid.shape[0], 8] = 0.0  # side anchors stand (their heading stays along +x)
         return boxes
 
     def anchor_columns(self) -> tuple[float, float] | None:
@@ -665,19 +665,25 @@ WARM_START_KEYS = ("model.num_queries", "model.side_anchor_columns")
 _QUERY_PARAMETERS = ("query_embed", "init_boxes")
 
 
-def warm_start(model: FlowADModel, checkpoint: str | Path) -> dict[str, Any]:
+def warm_start(model: FlowADModel, checkpoint: str | Path, *, camera: dict | None = None,
+               camera_source: str = "the training data") -> dict[str, Any]:
     """Load a trained checkpoint's weights into `model`, whose config may differ from the
     checkpoint's in WARM_START_KEYS only (e.g. side anchors added to a shipped model); any other
-    model or flow difference is a CheckpointError naming the keys. Every parameter is copied but
-    the query-indexed ones (_QUERY_PARAMETERS), of which the lane-grid anchors' rows
-    (anchor_grid[0] x anchor_grid[1], laid out the same in both) are copied and the rest keep
-    `model`'s fresh initialisation. Returns {checkpoint, sha256, fresh_queries} for the run's
-    record. Why: retraining from scratch lands anywhere in a wide range (seed 0 of one recipe:
-    0.244-0.338 held-out mAP depending on the recording), so a change to the queries is best
-    measured on the shipped weights."""
+    model or flow difference, or a parameter the checkpoint lacks (a training-only head such as
+    `loss.dense_weight`'s), is a CheckpointError naming it. `camera`: the rig of the data the
+    run trains on, checked against the checkpoint's (`check_camera`). Every parameter is copied
+    but the query-indexed ones (_QUERY_PARAMETERS), whose rows are copied where both configs lay
+    the same anchors out (`_shared_query_rows`) and otherwise keep `model`'s fresh
+    initialisation. Returns {checkpoint, sha256, fresh_queries} for the run's record. Why:
+    retraining from scratch lands anywhere in a wide range (seed 0 of one recipe: 0.244-0.338
+    held-out mAP depending on the recording), so a change to the queries is best measured on
+    the shipped weights."""
     import hashlib
 
-    trained, _ = load_checkpoint(checkpoint)
+    try:
+        trained, _ = load_checkpoint(checkpoint, camera=camera, camera_source=camera_source)
+    except CheckpointError as exc:
+        raise CheckpointError(f"--init-from: {exc}") from None
     diff = [k for k in _diff_dicts(model.config.to_dict(), trained.config.to_dict())
             if k.split(".")[0] in ("model", "flow") and k not in WARM_START_KEYS]
     if diff:
@@ -685,16 +691,31 @@ def warm_start(model: FlowADModel, checkpoint: str | Path) -> dict[str, Any]:
                               f"(a warm start may change only {', '.join(WARM_START_KEYS)})")
     src = trained.state_dict()
     own = model.state_dict()
-    lane = model.config.model.anchor_grid[0] * model.config.model.anchor_grid[1]
+    missing = [k for k in own if k not in src]
+    if missing:
+        raise CheckpointError(f"--init-from {checkpoint} has no weights for {', '.join(missing[:3])}"
+                              f"{' and more' if len(missing) > 3 else ''} (a training-only head switched on, e.g. loss.dense_weight?)")
+    shared = _shared_query_rows(model.config.model, trained.config.model)
     with torch.no_grad():
         for name, value in own.items():
             if name in _QUERY_PARAMETERS:
-                value[:lane] = src[name][:lane]
+                value[:shared] = src[name][:shared]
             else:
                 value.copy_(src[name])
     digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
-    return {"checkpoint": str(checkpoint), "sha256": digest,
-            "fresh_queries": model.config.model.num_queries - lane}
+    return {"checkpoint": str(checkpoint), "sha256": digest, "fresh_queries": model.config.model.num_queries - shared}
+
+
+def _shared_query_rows(new: Any, old: Any) -> int:
+    """How many leading query rows two model configs (identical but for WARM_START_KEYS) lay out
+    the same: all of them for the same query set; else the lane grid, and the side columns after
+    it when both have the same number (the random queries that follow depend on their count)."""
+    if new.num_queries == old.num_queries and new.side_anchor_columns == old.side_anchor_columns:
+        return new.num_queries
+    lane = new.anchor_grid[0] * new.anchor_grid[1]
+    if new.side_anchor_columns == old.side_anchor_columns:
+        lane += 2 * new.side_anchor_columns * ((new.anchor_grid[0] + 1) // 2)
+    return min(lane, new.num_queries, old.num_queries)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -127,7 +127,8 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
     model = FlowADModel(config)
     # Before the optimizer exists (it holds the parameters, not copies) and before a resume,
     # which overwrites the weights with the run's own and checks the warm start was the same.
-    warm = warm_start(model, init_from) if init_from is not None else None
+    warm = warm_start(model, init_from, camera=manifest.get("camera"),
+                      camera_source=f"{Path(data_dir) / 'manifest.json'}") if init_from is not None else None
     if warm is not None:
         data_identity = {**data_identity, "init_from": warm["sha256"]}
     out.mkdir(parents=True, exist_ok=True)  # only once the data (and the warm start) are known good
@@ -140,8 +141,9 @@ def _train(data_dir, config, out_dir, epochs, seed, threads, *, max_steps, resum
         if normalised_config_dict(blob.get("config")) != config.to_dict():
             raise CheckpointError(f"{state_path} was written with a different config; use a new --out or the same config")
         if blob.get("data") is not None and blob["data"] != data_identity:
-            raise CheckpointError(f"{state_path} was trained on other data or from another --init-from ({blob['data']}); "
-                                  "use a new --out or the same data and --init-from")
+            differ = sorted(k for k in blob["data"].keys() | data_identity.keys() if blob["data"].get(k) != data_identity.get(k))
+            raise CheckpointError(f"{state_path} was trained with another {', '.join(differ)} (other data or another "
+                                  "--init-from); use a new --out or the same data and --init-from")
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         sched.load_state_dict(blob["scheduler"])

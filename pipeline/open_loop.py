@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-# The crossing traffic (heading off the ego's, moving): one definition for detection and tracking.
-from perception.metrics import CROSSING_MIN_ANGLE_RAD, CROSSING_MIN_SPEED_MPS
-from pipeline.tracker import Tracker, TrackerConfig, TrackerState, wrap_angle
+from perception.metrics import is_crossing
+from pipeline.tracker import Tracker, TrackerConfig, TrackerState
 from pipeline.tracking_metrics import FrameObjects, amota
 
 RANGE_M = 50.0
@@ -141,8 +140,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
                     vel_hits.append(track.hits)
                     speed = float(np.hypot(*gt_v[g]))
                     vel_along.append(float((track.position - gt_xy[g]) @ gt_v[g]) / speed if speed > 0 else np.nan)
-                    off_heading = abs(float(wrap_angle(boxes[g, 6])))  # yaw in the ego frame
-                    vel_crossing.append(off_heading > CROSSING_MIN_ANGLE_RAD and speed > CROSSING_MIN_SPEED_MPS)
+                    vel_crossing.append(bool(is_crossing(boxes[g, 6], speed)))  # yaw in the ego frame
             frames_scored.append(
                 FrameObjects(
                     gt_ids=boxes[:, 9].astype(int) + offset if len(boxes) else np.zeros(0, dtype=int),

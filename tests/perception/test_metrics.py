@@ -152,16 +152,21 @@ def test_recall_by_lateral_offset_splits_crossing_from_along_traffic():
         box(30, 15, yaw=-1.57, vy=-8),    # crossing, 15 m to the right: only a faint detection
         box(5, 14, yaw=1.57, vy=1.0),     # across but standing (1 m/s): along traffic
         box(40, 40, yaw=1.57, vy=8),      # 56.6 m away: beyond the range, not counted
+        box(-20, 3, yaw=3.1, vx=-15),     # oncoming, 3 m aside: crossing traffic, missed
+        box(-10, -3, yaw=2 * np.pi - 0.1, vx=20),  # along (its yaw wraps to -0.1): missed
     ])
     pred = np.array([box(10, 0.5), box(25, -29), box(30, 15), box(40, 40)])
     res = recall_by_lateral_offset([FrameDetections(pred, np.array([0.9, 0.9, 0.1, 0.9]), gt)])
-    assert res["along"]["0-6 m"] == {"n": 1, "recall": 1.0}
+    assert res["along"]["0-6 m"] == {"n": 2, "recall": 0.5}
     assert res["along"]["6-12 m"] == {"n": 1, "recall": 0.0}
     assert res["along"]["12-20 m"] == {"n": 1, "recall": 0.0}
     assert res["crossing"]["12-20 m"] == {"n": 1, "recall": 0.0}
     assert res["crossing"]["20-35 m"] == {"n": 1, "recall": 1.0}
-    assert res["crossing"]["0-6 m"] == {"n": 0, "recall": None}
-    assert sum(b["n"] for part in ("along", "crossing") for b in res[part].values()) == 5
+    assert res["crossing"]["0-6 m"] == {"n": 1, "recall": 0.0}
+    assert res["crossing"]["6-12 m"] == {"n": 0, "recall": None}
+    assert sum(b["n"] for part in ("along", "crossing") for b in res[part].values()) == 7
+    # No frames, or none with cars: every bin empty.
+    assert recall_by_lateral_offset([])["crossing"]["0-6 m"] == {"n": 0, "recall": None}
     assert (res["score_threshold"], res["match_radius_m"], res["max_range_m"]) == (0.3, 2.0, 50.0)
 
 

@@ -424,20 +424,23 @@ def test_concat_frame_fusion_trains_and_keeps_the_sum_models_parameters(small_co
 def test_side_anchor_columns_cover_the_crossing_traffic_ahead():
     cfg = PerceptionConfig()
     plain = FlowADModel(cfg).init_boxes.detach()
-    side_cfg = cfg.replace(model=dataclasses.replace(cfg.model, side_anchor_columns=2, num_queries=65))
+    side_cfg = cfg.replace(model=dataclasses.replace(cfg.model, side_anchor_columns=2, num_queries=70))
     side = FlowADModel(side_cfg).init_boxes.detach()
-    assert side.shape == (65, 10)
-    assert torch.equal(side[:49], plain[:49])  # the lane grid is unchanged
-    extra = side[49:]
-    # Rows x = 0, 15, 30, 45 (the forward half of the 7 rows); columns 12 + k * (45 - 12) / 2
+    assert side.shape == (70, 10)
+    assert torch.equal(side[:49], plain[:49])  # the lane grid is unchanged, moving at anchor_speed_mps
+    extra = side[49:65]
+    # Rows x = 0, 15, 30, 45 (the forward half of the 7 rows) x columns 12 + k * (45 - 12) / 2
     # for k = 1, 2 on either side: +-28.5 and +-45 m; standing, since a crossing car may drive
     # any way.
-    assert sorted({round(float(x), 3) + 0.0 for x in extra[:, 0]}) == [0.0, 15.0, 30.0, 45.0]
-    assert sorted({round(float(y), 3) for y in extra[:, 1]}) == [-45.0, -28.5, 28.5, 45.0]
+    pairs = {(round(float(x), 3) + 0.0, round(float(y), 3)) for x, y in extra[:, :2]}
+    assert pairs == {(x, y) for x in (0.0, 15.0, 30.0, 45.0) for y in (-45.0, -28.5, 28.5, 45.0)}
     assert torch.all(extra[:, 8:10] == 0)
-    assert torch.all(plain[:49, 8] == cfg.model.anchor_speed_mps)
-    # 49 lane anchors + 16 side anchors need 65 queries: one fewer is a ConfigError.
-    with pytest.raises(ValueError, match="model.anchor_grid.*side_anchor_columns"):
+    # The 5 random queries after them keep the anchors' forward speed.
+    assert torch.all(side[65:, 8] == cfg.model.anchor_speed_mps)
+    # 49 lane anchors + 16 side anchors need 65 queries: one fewer is a ConfigError with the numbers.
+    with pytest.raises(ValueError, match="model.anchor_grid.*side_anchor_columns.*need 65 queries, model.num_queries is 64"):
         cfg.replace(model=dataclasses.replace(cfg.model, side_anchor_columns=2, num_queries=64))
     with pytest.raises(ValueError, match="model.side_anchor_columns"):
         cfg.replace(model=dataclasses.replace(cfg.model, side_anchor_columns=-1))
+    with pytest.raises(ValueError, match="model.side_anchor_columns.*anchor_y_range_m"):
+        cfg.replace(model=dataclasses.replace(cfg.model, side_anchor_columns=1, num_queries=60, anchor_y_range_m=45.0))

@@ -250,41 +250,63 @@ def test_interrupted_training_resumes_to_the_same_weights(synthetic_dir, small_c
 
 
 def test_warm_start_adds_side_anchors_to_a_trained_model(synthetic_dir, small_config, tmp_path):
+    from perception.model import warm_start
+
     base = tmp_path / "base"
     train(synthetic_dir, small_config, base, epochs=1, seed=0, threads=1, max_steps=2, progress=False)
     trained, _ = load_checkpoint(base / "model.pt")
     # anchor_grid (4, 3): 12 lane anchors; one side column each side on the 2 forward rows: 4 more.
     wide = small_config.replace(model=dataclasses.replace(small_config.model, side_anchor_columns=1, num_queries=16))
     out = tmp_path / "wide"
-    s = train(synthetic_dir, wide, out, epochs=1, seed=0, threads=1, max_steps=2, progress=False, init_from=base / "model.pt")
+    # A vanishing lr (1e-30; 0 is not a valid config): the run's weights stay the warm start's
+    # (to 1e-20), so the run itself shows what was copied.
+    frozen = wide.replace(train=dataclasses.replace(wide.train, lr=1e-30))
+    same = lambda a, b: torch.allclose(a, b, rtol=0.0, atol=1e-20)
+    s = train(synthetic_dir, frozen, out, epochs=1, seed=0, threads=1, max_steps=2, progress=False, init_from=base / "model.pt")
     assert s["init_from"]["fresh_queries"] == 4 and len(s["init_from"]["sha256"]) == 64
-    # Before any step the copied weights are the trained ones; the new queries' rows are fresh.
-    from perception.model import warm_start
-    fresh = FlowADModel(wide)
-    before = {k: v.clone() for k, v in fresh.state_dict().items()}
-    warm_start(fresh, base / "model.pt")
-    after, src = fresh.state_dict(), trained.state_dict()
-    for name, value in after.items():
+    run, _ = load_checkpoint(out / "model.pt")
+    anchors = FlowADModel(frozen).init_boxes.detach()  # the anchor layout is deterministic
+    src = trained.state_dict()
+    for name, value in run.named_parameters():  # (batch-norm statistics move without the lr)
+        value = value.detach()
         if name in ("query_embed", "init_boxes"):
-            assert torch.equal(value[:12], src[name]) and torch.equal(value[12:], before[name][12:])
+            assert value.shape[0] == 16 and same(value[:12], src[name]), name
         else:
-            assert torch.equal(value, src[name]), name
-    # Resuming the run from another starting point would mix two runs.
-    with pytest.raises(CheckpointError, match="init-from"):
-        train(synthetic_dir, wide, out, epochs=1, seed=0, threads=1, max_steps=3, progress=False)
+            assert same(value, src[name]), name
+    assert same(run.init_boxes.detach()[12:], anchors[12:])  # the side anchors start where the config puts them
+    # Resuming with the same starting point goes on; from none (or another) would mix two runs.
+    assert train(synthetic_dir, frozen, out, epochs=2, seed=0, threads=1, max_steps=3, progress=False,
+                 init_from=base / "model.pt")["steps"] == 3
+    with pytest.raises(CheckpointError, match="another init_from"):
+        train(synthetic_dir, frozen, out, epochs=2, seed=0, threads=1, max_steps=4, progress=False)
+    # A warm start into the same query set keeps every query, the side anchors included.
+    again = FlowADModel(frozen)
+    assert warm_start(again, out / "model.pt")["fresh_queries"] == 0
+    resumed, _ = load_checkpoint(out / "model.pt")
+    assert all(torch.equal(v, resumed.state_dict()[k]) for k, v in again.state_dict().items())
     # Any other model change is refused, naming the key.
     other = wide.replace(model=dataclasses.replace(wide.model, embed_dim=32))
     with pytest.raises(CheckpointError, match="model.embed_dim"):
         train(synthetic_dir, other, tmp_path / "other", epochs=1, seed=0, threads=1, max_steps=1, progress=False,
               init_from=base / "model.pt")
+    # A training-only head the checkpoint lacks is named, not a KeyError.
+    assert small_config.loss.dense_weight == 0  # base has no dense head
+    dense = small_config.replace(loss=dataclasses.replace(small_config.loss, dense_weight=1.0))
+    with pytest.raises(CheckpointError, match="no weights for dense_head"):
+        warm_start(FlowADModel(dense), base / "model.pt")
+    assert not (tmp_path / "other").exists()
 
 
-def test_train_cli_names_a_bad_init_from(synthetic_dir, tmp_path, capsys):
+def test_train_cli_names_a_bad_init_from(synthetic_dir, small_config, tmp_path, capsys):
     from pipeline.cli import main
 
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
-    for path, needle in ((tmp_path / "missing.pt", "--init-from .*missing.pt: no such file"), (corrupt, "corrupt.pt is unreadable")):
+    small = tmp_path / "small"  # a model of other sizes than configs/perception/flowad.toml's
+    train(synthetic_dir, small_config, small, epochs=1, seed=0, threads=1, max_steps=1, progress=False)
+    for path, needle in ((tmp_path / "missing.pt", "--init-from .*missing.pt: no such file"),
+                         (corrupt, "--init-from: .*corrupt.pt is unreadable"),
+                         (small / "model.pt", "--init-from .*model.pt was trained with a different model: model.anchor_grid")):
         out = tmp_path / "out"
         rc = main(["train", "--data", str(synthetic_dir), "--config", "configs/perception/flowad.toml", "--out", str(out),
                    "--max-steps", "1", "--no-progress", "--init-from", str(path)])
