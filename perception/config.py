@@ -69,17 +69,17 @@ class ModelConfig:
     # the planner must see is ahead, and training time grows about linearly with the queries),
     # velocity 0 (a car out there may drive any way); model.num_queries must hold them; 0 = off.
     # Why: every query starts within +-anchor_y_range_m, and cars farther out sideways -- the
-    # crossing cars at a junction ahead -- were rarely found (shipped model, held-out recall of
-    # crossing cars at score 0.3: 0.86 within 6 m aside, 0.53 at 12-20 m, 0.26 at 20-35 m), and
-    # `full` entered a junction in front of a car it first saw 7 m away (intersection-straight, seed
-    # 110). Measured (stop 26, today's data/percep, seed 0, held-out; 2 columns = +-28.5 and +-45 m,
-    # 65 queries; 6 of the 16 lie beyond 50 m, where cars come from but are not scored): from
-    # scratch (3,600 steps) mAP 0.317 against 0.244 without, cars ahead and more than 12 m aside
-    # found 0.28 / 0.32 (30-50 m / nearer) against 0.12 / 0.20; but warm-started from the shipped
-    # model (1,200 steps, `egoflow train --init-from`) 0.371 against 0.381 for the same fine-tune
-    # without, 0.32 / 0.47 against 0.41 / 0.53, minFDE 4.81 against 4.30 m, and `full` on seeds
-    # 130-139 crashed in 6 of 80 episodes, as with the shipped model (9 of 80 with the fine-tune
-    # without). So off.
+    # traffic crossing a junction ahead -- were rarely found (shipped model, held-out
+    # `diagnostics.recall_by_lateral_offset` of crossing cars: 0.63 within 6 m aside, 0.38 at 12-20
+    # m, 0.12 at 20-35 m, 0.06 at 35-50 m), and `full` entered a junction in front of a car it first
+    # saw 7 m away (intersection-straight, seed 110). Measured (stop 26, today's data/percep, seed
+    # 0, held-out; 2 columns = +-28.5 and +-45 m, 65 queries; 6 of the 16 lie beyond 50 m, where
+    # cars come from but are not scored): from scratch (3,600 steps) mAP 0.317 against 0.244
+    # without, crossing recall at 20-35 / 35-50 m 0.14 / 0.12 against 0.02 / 0.06; but warm-started
+    # from the shipped model (1,200 steps, `egoflow train --init-from`) 0.371 against 0.381 for the
+    # same fine-tune without, 0.14 / 0.13 against 0.21 / 0.19, minFDE 4.81 against 4.30 m, and
+    # `full` on seeds 130-139 crashed in 6 of 80 episodes, as with the shipped model (9 with the
+    # fine-tune without; README, "Measured results", stop 26). So off.
     side_anchor_columns: int = 0
     # How the decoder combines the keypoint features it samples from the T cached frames (each
     # frame's keypoints moved back by the query's velocity and into that frame's ego frame):
@@ -91,7 +91,7 @@ class ModelConfig:
     # head: the shipped model's velocity for crossing cars was 2 m/s where they drove 8-15 m/s.
     # Measured (stop 25, today's data/percep, seed 0, 3,600 steps, held-out mAP): FlowAD 0.293
     # against 0.244 with "sum", the baseline 0.238 against 0.212, but mAVE no better (3.08 vs
-    # 3.00 m/s) and both below the shipped "sum" checkpoints, so "sum" stays (README, stop 25).
+    # 3.00 m/s) and both below the shipped "sum" checkpoints, so "sum" stays (docs/history.md, "Stop 25").
     frame_fusion: str = "sum"
 
     def validate(self) -> None:
