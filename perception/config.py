@@ -66,7 +66,7 @@ class ModelConfig:
     anchor_x_power: float = 1.0
     # Extra anchor columns on each side of the lane columns, evenly spaced from anchor_y_range_m
     # (exclusive) to 0.9 detection range (inclusive), on the rows at x >= 0 (the crossing traffic
-    # the planner must see is ahead, and training time grows about linearly with the queries),
+    # the planner must see is ahead, and every query adds training time),
     # velocity 0 (a car out there may drive any way); model.num_queries must hold them; 0 = off.
     # Why: every query starts within +-anchor_y_range_m, and cars farther out sideways -- the
     # traffic crossing a junction ahead -- were rarely found (shipped model, held-out
@@ -94,6 +94,21 @@ class ModelConfig:
     # 3.00 m/s) and both below the shipped "sum" checkpoints, so "sum" stays (docs/history.md, "Stop 25").
     frame_fusion: str = "sum"
 
+    @property
+    def lane_anchor_count(self) -> int:
+        """Anchors of the lane grid: anchor_grid[0] rows x anchor_grid[1] columns."""
+        return self.anchor_grid[0] * self.anchor_grid[1]
+
+    @property
+    def forward_anchor_rows(self) -> int:
+        """The grid rows at x >= 0, the last ones (the rows are symmetric about x = 0)."""
+        return (self.anchor_grid[0] + 1) // 2
+
+    @property
+    def side_anchor_count(self) -> int:
+        """Anchors of side_anchor_columns: that many columns per side on the forward rows."""
+        return 2 * self.side_anchor_columns * self.forward_anchor_rows
+
     def validate(self) -> None:
         _check(self.image_height % 32 == 0 and self.image_width % 32 == 0, "model.image_height/width",
                "must be multiples of 32 (four FPN levels, stride 32)")
@@ -104,8 +119,7 @@ class ModelConfig:
         _check(self.num_frames >= 1, "model.num_frames", "must be >= 1")
         _check(self.num_queries >= 1, "model.num_queries", "must be >= 1")
         _check(self.side_anchor_columns >= 0, "model.side_anchor_columns", "must be >= 0")
-        forward_rows = (self.anchor_grid[0] + 1) // 2  # rows at x >= 0 (rows are symmetric about 0)
-        lane, side = self.anchor_grid[0] * self.anchor_grid[1], 2 * self.side_anchor_columns * forward_rows
+        lane, side = self.lane_anchor_count, self.side_anchor_count
         _check(lane + side <= self.num_queries, "model.anchor_grid",
                f"more anchors (with model.side_anchor_columns) than model.num_queries: {lane} lane + {side} side "
                f"anchors need {lane + side} queries, model.num_queries is {self.num_queries}")

@@ -252,6 +252,15 @@ def _range_bins(ranges: np.ndarray, bins_m: tuple[float, ...]):
         yield f"{lo:g}-{hi:g} m", (ranges >= lo) & ((ranges <= hi) if i == last else (ranges < hi))
 
 
+def _match_distances(gt: np.ndarray, pred: np.ndarray, radius_m: float) -> np.ndarray:
+    """Per truth (G,): the centre distance [m] to the detection `_greedy_centre_pairs` pairs it
+    with, inf where none."""
+    err = np.full(len(gt), np.inf)
+    for g, _, dist in _greedy_centre_pairs(gt, pred, radius_m):
+        err[g] = dist
+    return err
+
+
 def _greedy_centre_pairs(gt: np.ndarray, pred: np.ndarray, radius_m: float) -> list[tuple[int, int, float]]:
     """One-to-one pairs (truth index, detection index, centre distance [m]) of one frame, nearest
     pairs first, distances strictly below radius_m."""
@@ -329,10 +338,7 @@ def recall_by_lateral_offset(frames: list[FrameDetections], *, lateral_bins_m: t
         gt = f.gt_boxes[_in_range(f.gt_boxes, max_range_m)] if len(f.gt_boxes) else f.gt_boxes
         if not len(gt):
             continue
-        pred = f.pred_boxes[f.pred_scores >= score_threshold]
-        found = np.zeros(len(gt), bool)
-        for g, _, _ in _greedy_centre_pairs(gt, pred, match_radius_m):
-            found[g] = True
+        found = np.isfinite(_match_distances(gt, f.pred_boxes[f.pred_scores >= score_threshold], match_radius_m))
         crossing = is_crossing(gt[:, 6], np.hypot(gt[:, 7], gt[:, 8]))
         rows.extend(zip(np.abs(gt[:, 1]).tolist(), crossing.tolist(), found.tolist()))
     arr = np.asarray(rows, float).reshape(-1, 3)
@@ -360,11 +366,8 @@ def recall_by_range(frames: list[FrameDetections], *, range_bins_m: tuple[float,
     for f in frames:
         if not len(f.gt_boxes):
             continue
-        pred = f.pred_boxes[f.pred_scores >= score_threshold]
         rng = np.hypot(f.gt_boxes[:, 0], f.gt_boxes[:, 1])
-        err = np.full(len(f.gt_boxes), np.inf)
-        for g, _, dist in _greedy_centre_pairs(f.gt_boxes, pred, match_radius_m):
-            err[g] = dist
+        err = _match_distances(f.gt_boxes, f.pred_boxes[f.pred_scores >= score_threshold], match_radius_m)
         found.extend(zip(rng.tolist(), err.tolist()))
     arr = np.asarray(found, float).reshape(-1, 2)
     out: dict[str, Any] = {"score_threshold": score_threshold, "match_radius_m": match_radius_m}

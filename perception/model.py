@@ -128,13 +128,12 @@ class FlowADModel(nn.Module):
             # Odd rows half a column to the left: -range - half .. range - half.
             grid[1::2, :, 1] = ys - float(ys[1] - ys[0]) / 2
         grid = grid.reshape(-1, 2)
-        lane_anchors = grid.shape[0]
         if m.side_anchor_columns:
             far = 0.9 * m.detection_range_m
             k = torch.arange(1, m.side_anchor_columns + 1, dtype=torch.float32)
             side_y = m.anchor_y_range_m + k * (far - m.anchor_y_range_m) / m.side_anchor_columns
             side_y = torch.cat([-side_y.flip(0), side_y])
-            ahead = xs[gx // 2:]  # the rows at x >= 0: the crossing traffic that matters is ahead, and each query costs time
+            ahead = xs[gx - m.forward_anchor_rows:]  # the crossing traffic that matters is ahead
             grid = torch.cat([grid, torch.stack(torch.meshgrid(ahead, side_y, indexing="ij"), -1).reshape(-1, 2)])
         extra = m.num_queries - grid.shape[0]
         rnd = (torch.rand(extra, 2, generator=g) * 2 - 1) * torch.tensor([m.detection_range_m, m.anchor_y_range_m])
@@ -145,7 +144,8 @@ class FlowADModel(nn.Module):
         boxes[:, 3:6] = torch.tensor([5.0, 2.0, 1.5]).log()
         boxes[:, 7] = 1.0
         boxes[:, 8] = m.anchor_speed_mps
-        boxes[lane_anchors:grid.shape[0], 8] = 0.0  # side anchors stand (their heading stays along +x)
+        side = slice(m.lane_anchor_count, m.lane_anchor_count + m.side_anchor_count)
+        boxes[side, 8] = 0.0  # side anchors stand (their heading stays along +x)
         return boxes
 
     def anchor_columns(self) -> tuple[float, float] | None:
@@ -712,10 +712,8 @@ def _shared_query_rows(new: Any, old: Any) -> int:
     it when both have the same number (the random queries that follow depend on their count)."""
     if new.num_queries == old.num_queries and new.side_anchor_columns == old.side_anchor_columns:
         return new.num_queries
-    lane = new.anchor_grid[0] * new.anchor_grid[1]
-    if new.side_anchor_columns == old.side_anchor_columns:
-        lane += 2 * new.side_anchor_columns * ((new.anchor_grid[0] + 1) // 2)
-    return min(lane, new.num_queries, old.num_queries)
+    laid_out = new.lane_anchor_count + (new.side_anchor_count if new.side_anchor_columns == old.side_anchor_columns else 0)
+    return min(laid_out, new.num_queries, old.num_queries)
 
 
 def count_parameters(model: nn.Module) -> int:
