@@ -152,6 +152,65 @@ def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int 
     return tuple(obstacles)
 
 
+def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego, horizon_steps: int, dt_s: float,
+                               speed_fraction: float, standing_mps: float, probability: float) -> tuple[Obstacle, ...]:
+    """Each obstacle whose track lies on a map lane crossing the ego's way gets one more
+    forecast mode: along that lane at the speed the lane's traffic may have
+    (speed_fraction x its speed limit, or the track's speed plus two standard deviations when
+    that is faster), with `probability`; its other modes keep their ratios in the rest.
+    A track whose speed plus two standard deviations is below standing_mps [m/s] is trusted to
+    stand and gets none.
+
+    Why: a crossing car's track is poor exactly where the yield check needs it. Replaying
+    `full`'s junction crashes (intersection-right seeds 136 and 139), the car that hit the ego
+    was seen within 2 m for most of its last 5 s, but as four or five short tracks in turn,
+    each born near standing (0.3-1.2 m/s where it drove 6.6-7.8 m/s) and ignored by the yield
+    check (it skips obstacles below 0.5 m/s), or slowed to 3.8-4.8 m/s; the motion head's
+    modes put it 10-50 m off where it was 3 s later. The map says which way that lane's
+    traffic goes and how fast it may; the ego yields to that until the track shows the car
+    standing. Which lane: the closest along the track's velocity when the velocity is known
+    (faster than two standard deviations), else the closest by position. Lanes of the ego's
+    own road segment, and lanes within 0.5 rad of the ego's heading, are along its way, not
+    crossing it (their cars are followed, not yielded to)."""
+    if not obstacles:
+        return obstacles
+    by_id = {t.track_id: t for t in tracks}
+    ego_lane = road.closest_lane_along(ego.position, ego.heading)
+    out = []
+    for ob in obstacles:
+        tr = by_id.get(ob.obstacle_id)
+        if tr is None:
+            out.append(ob)
+            continue
+        speed = float(np.hypot(*tr.velocity))
+        speed_std = float(np.sqrt(max(tr.covariance[2, 2], tr.covariance[3, 3])))
+        upper = speed + 2.0 * speed_std
+        if upper < standing_mps:
+            out.append(ob)
+            continue
+        if tr.velocity_known and speed > 2.0 * speed_std and speed >= LANE_FORECAST_MIN_SPEED_MPS:
+            lane_index = road.closest_lane_along(tr.position, float(np.arctan2(tr.velocity[1], tr.velocity[0])))
+        else:
+            lane_index = road.closest_lane(tr.position)
+        if lane_index is None or (ego_lane is not None and lane_index[:2] == ego_lane[:2]):
+            out.append(ob)
+            continue
+        lane = road.lane(lane_index)
+        s0, _ = lane.local_coordinates(tr.position)
+        lane_heading = float(lane.heading_at(min(max(s0, 0.0), lane.length)))
+        if abs((lane_heading - ego.heading + np.pi) % (2 * np.pi) - np.pi) < 0.5:
+            out.append(ob)
+            continue
+        v = max(speed_fraction * float(getattr(lane, "speed_limit", 0.0) or 0.0), upper)
+        mode = lane_following_forecast(road, lane_index, tr.position, lane_heading, v, horizon_steps * dt_s, dt_s, probability)
+        if mode is None:
+            out.append(ob)
+            continue
+        kept = tuple(dataclasses.replace(fc, probability=fc.probability * (1.0 - probability)) for fc in ob.forecasts)
+        out.append(dataclasses.replace(ob, forecasts=kept + (mode,)))
+    return tuple(out)
+
+
 def pose_history(obs: Observation, feedback: bool, min_history: int = 3) -> list[tuple[float, float, float]]:
     """The ego pose history (x, y, heading), oldest first, the current pose last: the executed
     poses (feedback) or a straight-ahead history at the current pose (feedback off: fixed
@@ -223,6 +282,9 @@ class FullStackAgent(PlannerAgent):
                                         forecast_source=pc.forecast_source,
                                         inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m),
                                         road=obs.road)
+        if pc.crossing_worst_case:
+            obstacles = crossing_worst_case_modes(obstacles, tracks, obs.road, obs.ego, steps, obs.dt_s,
+                                                  pc.crossing_speed_fraction, pc.crossing_standing_mps, pc.crossing_mode_probability)
         latency["tracker"] = 1e3 * (time.perf_counter() - t1)
         return obstacles
 

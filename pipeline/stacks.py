@@ -94,6 +94,15 @@ class PerceptionStackConfig:
     # 2 m (half a 4 m lane: every car on the road) took `full` from 0.338 to 0.250 collisions on
     # the 80-episode suite (1.5 m: 0.250 too, lower route completion; docs/history.md, "Why `full` crashes").
     lane_snap_m: float = 2.0
+    # Worst-case modes for crossing traffic (`pipeline.full_stack.crossing_worst_case_modes`):
+    # a track on a map lane that crosses the ego's way gets one more forecast mode with
+    # crossing_mode_probability, along that lane at crossing_speed_fraction of its speed limit
+    # (or its own speed plus two standard deviations, when faster), unless its speed plus two
+    # standard deviations is below crossing_standing_mps [m/s].
+    crossing_worst_case: bool = False
+    crossing_speed_fraction: float = 0.8
+    crossing_standing_mps: float = 1.0
+    crossing_mode_probability: float = 0.3
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -106,6 +115,12 @@ class PerceptionStackConfig:
             raise ValueError("perception.obstacle_inflation_long_m and perception.obstacle_inflation_lat_m must be finite and >= 0")
         if not (math.isfinite(self.lane_snap_m) and self.lane_snap_m >= 0):
             raise ValueError(f"perception.lane_snap_m must be finite and >= 0, got {self.lane_snap_m}")
+        if not (math.isfinite(self.crossing_speed_fraction) and 0.0 <= self.crossing_speed_fraction <= 2.0):
+            raise ValueError(f"perception.crossing_speed_fraction must be in [0, 2], got {self.crossing_speed_fraction}")
+        if not (math.isfinite(self.crossing_standing_mps) and self.crossing_standing_mps >= 0):
+            raise ValueError(f"perception.crossing_standing_mps must be finite and >= 0, got {self.crossing_standing_mps}")
+        if not 0.0 < self.crossing_mode_probability < 1.0:
+            raise ValueError(f"perception.crossing_mode_probability must be in (0, 1), got {self.crossing_mode_probability}")
         if self.forecast_source not in FORECAST_SOURCES:
             raise ValueError(f"perception.forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {self.forecast_source!r}")
 

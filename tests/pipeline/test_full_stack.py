@@ -246,3 +246,80 @@ def test_a_rig_other_than_the_checkpoints_is_a_clear_error():
 
     with pytest.raises(ValueError, match=r"pitch_deg = 0.0 in the stack's \[camera\] but 12.0 in training"):
         build_stack("full", load_stack_config(None, ("camera.pitch_deg=0",)))
+
+
+def _crossing_map():
+    """A two-lane road a -> b along +x (y = 0 and 4: the ego's), a parallel road e -> f at
+    y = -20, and a lane c -> d crossing both at x = 50, from y = -50 to y = 50 (heading +pi/2;
+    +y is right in highway-env's frame), speed limit 10 m/s."""
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import RoadNetwork
+
+    from sims.roads import RoadMap
+
+    net = RoadNetwork()
+    for i in range(2):
+        net.add_lane("a", "b", StraightLane([0.0, 4.0 * i], [200.0, 4.0 * i], speed_limit=20.0))
+    net.add_lane("e", "f", StraightLane([0.0, -20.0], [200.0, -20.0], speed_limit=20.0))
+    net.add_lane("c", "d", StraightLane([50.0, -50.0], [50.0, 50.0], speed_limit=10.0))
+    return RoadMap(net)
+
+
+def _track(track_id, x, y, vx, vy, speed_std):
+    from pipeline.tracker import Track
+
+    t = 0.1 * np.arange(1, 31)
+    modes = np.stack([np.stack([x + vx * t, y + vy * t], 1)] * 2)
+    cov = np.diag([0.25, 0.25, speed_std**2, speed_std**2])
+    return Track(track_id, np.array([x, y, vx, vy]), cov, 0.0, 5.0, 2.0, 0.9, 12, 0, 12, True,
+                 forecasts=modes, forecast_probs=np.array([0.6, 0.4]), forecast_origin=np.array([x, y, vx, vy]))
+
+
+def test_crossing_tracks_get_a_worst_case_mode_along_their_lane():
+    """`perception.crossing_worst_case`: a track on a lane crossing the ego's way gets one more
+    mode along that lane, at 0.8 of its speed limit or its speed plus two standard deviations
+    (the faster), with the mode's probability taken from the others in proportion; a track
+    trusted to stand, one on the ego's own road, and one on a lane along the ego's heading get
+    nothing."""
+    from pipeline.full_stack import crossing_worst_case_modes
+    from sims.types import VehicleState
+
+    road = _crossing_map()
+    ego = VehicleState(0, 30.0, 0.0, 0.0, 10.0, 10.0, 0.0, 5.0, 2.0, ("a", "b", 0), True, False)
+    tracks = [
+        _track(1, 50.0, -20.0, 0.0, 1.0, 0.1),   # crossing, read slow (1 m/s): the lane's 8 m/s
+        _track(2, 50.0, -25.0, 0.0, 0.0, 0.1),   # crossing, standing: 0 + 2 x 0.1 < 1 m/s
+        _track(3, 60.0, 4.0, 5.0, 0.0, 0.1),     # the ego's road, the next lane
+        _track(4, 80.0, -20.0, 0.0, 0.0, 3.0),   # a parallel road: along the ego's heading
+        _track(5, 50.0, -30.0, 0.0, 0.2, 3.0),   # crossing, young (velocity unknown to 3 m/s): by position
+        _track(6, 50.0, -35.0, 0.0, 9.5, 1.0),   # crossing, faster than the lane's 8: 9.5 + 2
+    ]
+    obstacles = tracks_to_obstacles(tracks, 30, 0.1, forecast_source="anchored")
+    out = crossing_worst_case_modes(obstacles, tracks, road, ego, 30, 0.1, 0.8, 1.0, 0.3)
+    by_id = {o.obstacle_id: o for o in out}
+    for untouched in (2, 3, 4):
+        assert by_id[untouched] is obstacles[untouched - 1]
+    t = 0.1 * np.arange(1, 31)
+    for track_id, speed in ((1, 8.0), (5, 8.0), (6, 11.5)):
+        ob, before = by_id[track_id], obstacles[track_id - 1]
+        assert len(ob.forecasts) == len(before.forecasts) + 1
+        mode = ob.forecasts[-1]
+        assert mode.probability == pytest.approx(0.3)
+        assert sum(f.probability for f in ob.forecasts) == pytest.approx(1.0)
+        for new, old in zip(ob.forecasts[:-1], before.forecasts):
+            assert new.probability == pytest.approx(0.7 * old.probability)
+            np.testing.assert_allclose(new.positions, old.positions)
+        y0 = tracks[track_id - 1].state[1]
+        np.testing.assert_allclose(mode.positions, np.stack([np.full(30, 50.0), y0 + speed * t], 1), atol=1e-9)
+        np.testing.assert_allclose(mode.headings, np.pi / 2, atol=1e-9)
+    assert crossing_worst_case_modes((), [], road, ego, 30, 0.1, 0.8, 1.0, 0.3) == ()
+
+
+@pytest.mark.parametrize("key, value", [("crossing_mode_probability", 1.0), ("crossing_mode_probability", 0.0),
+                                        ("crossing_speed_fraction", -0.1), ("crossing_speed_fraction", float("nan")),
+                                        ("crossing_standing_mps", -1.0)])
+def test_crossing_worst_case_settings_are_checked(key, value):
+    from pipeline.stacks import PerceptionStackConfig
+
+    with pytest.raises(ValueError, match=f"perception.{key}"):
+        PerceptionStackConfig(**{key: value})
