@@ -154,24 +154,33 @@ def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int 
 
 def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego, horizon_steps: int, dt_s: float,
                                speed_fraction: float, standing_mps: float, probability: float) -> tuple[Obstacle, ...]:
-    """Each obstacle whose track lies on a map lane crossing the ego's way gets one more
-    forecast mode: along that lane at the speed the lane's traffic may have
-    (speed_fraction x its speed limit, or the track's speed plus two standard deviations when
-    that is faster), with `probability`; its other modes keep their ratios in the rest.
+    """Each obstacle whose track lies on a map lane crossing the ego's way (within one lane
+    width of it) gets one more forecast mode: along that lane at the speed the lane's traffic
+    may have (speed_fraction x its speed limit, or the track's speed plus two standard
+    deviations when that is faster), with `probability`; its other modes keep their ratios in
+    the rest, and their indices (the new mode comes last, so the MPC's slots keep their keys).
     A track whose speed plus two standard deviations is below standing_mps [m/s] is trusted to
-    stand and gets none.
+    stand and gets none; so does a track with a non-finite state.
 
     Why: a crossing car's track is poor exactly where the yield check needs it. Replaying
     `full`'s junction crashes (intersection-right seeds 136 and 139), the car that hit the ego
-    was seen within 2 m for most of its last 5 s, but as four or five short tracks in turn,
-    each born near standing (0.3-1.2 m/s where it drove 6.6-7.8 m/s) and ignored by the yield
-    check (it skips obstacles below 0.5 m/s), or slowed to 3.8-4.8 m/s; the motion head's
-    modes put it 10-50 m off where it was 3 s later. The map says which way that lane's
-    traffic goes and how fast it may; the ego yields to that until the track shows the car
-    standing. Which lane: the closest along the track's velocity when the velocity is known
-    (faster than two standard deviations), else the closest by position. Lanes of the ego's
-    own road segment, and lanes within 0.5 rad of the ego's heading, are along its way, not
-    crossing it (their cars are followed, not yielded to)."""
+    was seen, but as four to six short tracks in turn, each born nearly standing (0.8-1.8 m/s,
+    some pointing the wrong way, where it drove 6.6-7.8 m/s), the longest-lived reading mostly
+    4-7 m/s; the motion head's modes put it mostly 10-40 m off where it was 3 s later. So the
+    forecasts reached the ego's path too late for the yield check. The map says which way that
+    lane's traffic goes and how fast it may; the ego yields to that until the track shows the
+    car standing.
+
+    Which lane: the closest along the track's velocity when the velocity is known (faster than
+    two standard deviations and LANE_FORECAST_MIN_SPEED_MPS), else the closest by position.
+    Lanes of the ego's own road segment, and lanes within 0.5 rad of the ego's heading, are
+    along its way, not crossing it (their cars are followed, not yielded to). Lanes running
+    against the ego's heading count: a left turn crosses them.
+
+    Limits: the MPC's yield check skips an obstacle slower than 0.5 m/s whatever its modes
+    (`planner.mpc._yield_paths`), so for such a track the mode reaches only the keep-outs; and
+    a mode of the others that drops below the yield check's 0.25 in the rescaling is no longer
+    checked there."""
     if not obstacles:
         return obstacles
     by_id = {t.track_id: t for t in tracks}
@@ -179,7 +188,7 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
     out = []
     for ob in obstacles:
         tr = by_id.get(ob.obstacle_id)
-        if tr is None:
+        if tr is None or not (np.all(np.isfinite(tr.state)) and np.all(np.isfinite(tr.covariance))):
             out.append(ob)
             continue
         speed = float(np.hypot(*tr.velocity))
@@ -197,12 +206,16 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
             continue
         lane = road.lane(lane_index)
         s0, _ = lane.local_coordinates(tr.position)
-        lane_heading = float(lane.heading_at(min(max(s0, 0.0), lane.length)))
-        if abs((lane_heading - ego.heading + np.pi) % (2 * np.pi) - np.pi) < 0.5:
+        on_lane = lane.distance(tr.position) <= float(lane.width_at(s0))
+        if not on_lane or road.heading_offset(lane_index, tr.position, ego.heading) < 0.5:
             out.append(ob)
             continue
-        v = max(speed_fraction * float(getattr(lane, "speed_limit", 0.0) or 0.0), upper)
-        mode = lane_following_forecast(road, lane_index, tr.position, lane_heading, v, horizon_steps * dt_s, dt_s, probability)
+        limit = lane.speed_limit if lane.speed_limit is not None else road.DEFAULT_SPEED_LIMIT_MPS
+        v = max(speed_fraction * float(limit), upper)
+        # The lane's own heading where the track projects: lane_following_forecast measures the
+        # car's heading against it, so the mode runs along the lane with no sideways drift.
+        mode = lane_following_forecast(road, lane_index, tr.position, float(lane.heading_at(s0)), v,
+                                       horizon_steps * dt_s, dt_s, probability if ob.forecasts else 1.0)
         if mode is None:
             out.append(ob)
             continue

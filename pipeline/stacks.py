@@ -119,8 +119,11 @@ class PerceptionStackConfig:
             raise ValueError(f"perception.crossing_speed_fraction must be in [0, 2], got {self.crossing_speed_fraction}")
         if not (math.isfinite(self.crossing_standing_mps) and self.crossing_standing_mps >= 0):
             raise ValueError(f"perception.crossing_standing_mps must be finite and >= 0, got {self.crossing_standing_mps}")
-        if not 0.0 < self.crossing_mode_probability < 1.0:
-            raise ValueError(f"perception.crossing_mode_probability must be in (0, 1), got {self.crossing_mode_probability}")
+        from planner.mpc import YIELD_MIN_MODE_PROBABILITY  # here: planner.mpc loads CasADi
+
+        if not YIELD_MIN_MODE_PROBABILITY <= self.crossing_mode_probability < 1.0:
+            # Less likely modes are not checked by the MPC's yield check: the mode would do nothing there.
+            raise ValueError(f"perception.crossing_mode_probability must be in [{YIELD_MIN_MODE_PROBABILITY}, 1), got {self.crossing_mode_probability}")
         if self.forecast_source not in FORECAST_SOURCES:
             raise ValueError(f"perception.forecast_source must be one of {', '.join(FORECAST_SOURCES)}, got {self.forecast_source!r}")
 

@@ -249,9 +249,9 @@ def test_a_rig_other_than_the_checkpoints_is_a_clear_error():
 
 
 def _crossing_map():
-    """A two-lane road a -> b along +x (y = 0 and 4: the ego's), a parallel road e -> f at
-    y = -20, and a lane c -> d crossing both at x = 50, from y = -50 to y = 50 (heading +pi/2;
-    +y is right in highway-env's frame), speed limit 10 m/s."""
+    """A road a -> b along +x (lanes at y = 0 and 4: the ego's; and a third, diagonal one), a
+    parallel road e -> f at y = -20, and a lane c -> d crossing them at x = 50, from y = -50 to
+    y = 50 (heading +pi/2; +y is right in highway-env's frame), speed limit 10 m/s."""
     from highway_env.road.lane import StraightLane
     from highway_env.road.road import RoadNetwork
 
@@ -260,6 +260,9 @@ def _crossing_map():
     net = RoadNetwork()
     for i in range(2):
         net.add_lane("a", "b", StraightLane([0.0, 4.0 * i], [200.0, 4.0 * i], speed_limit=20.0))
+    # A third lane of the ego's own segment, 45 degrees off its heading (x = 100..140): its
+    # cars are on the ego's road, left out by the segment rule alone, not by the heading rule.
+    net.add_lane("a", "b", StraightLane([100.0, 20.0], [140.0, 60.0], speed_limit=20.0))
     net.add_lane("e", "f", StraightLane([0.0, -20.0], [200.0, -20.0], speed_limit=20.0))
     net.add_lane("c", "d", StraightLane([50.0, -50.0], [50.0, 50.0], speed_limit=10.0))
     return RoadMap(net)
@@ -315,7 +318,7 @@ def test_crossing_tracks_get_a_worst_case_mode_along_their_lane():
     assert crossing_worst_case_modes((), [], road, ego, 30, 0.1, 0.8, 1.0, 0.3) == ()
 
 
-@pytest.mark.parametrize("key, value", [("crossing_mode_probability", 1.0), ("crossing_mode_probability", 0.0),
+@pytest.mark.parametrize("key, value", [("crossing_mode_probability", 1.0), ("crossing_mode_probability", 0.2),
                                         ("crossing_speed_fraction", -0.1), ("crossing_speed_fraction", float("nan")),
                                         ("crossing_standing_mps", -1.0)])
 def test_crossing_worst_case_settings_are_checked(key, value):
@@ -323,3 +326,59 @@ def test_crossing_worst_case_settings_are_checked(key, value):
 
     with pytest.raises(ValueError, match=f"perception.{key}"):
         PerceptionStackConfig(**{key: value})
+
+
+def test_crossing_worst_case_modes_leave_out_what_is_not_a_crossing_car():
+    """The lane from the position alone while the velocity is unknown (a young track read
+    moving the wrong way still gets its lane's direction); the ego's own road segment even
+    where its lane points elsewhere; a track far from every lane; a non-finite state. A track
+    without modes gets the worst-case one with probability 1, and the mode reaches the MPC's
+    yield check."""
+    from pipeline.full_stack import crossing_worst_case_modes
+    from planner.mpc import _yield_paths
+    from sims.types import VehicleState
+
+    road = _crossing_map()
+    ego = VehicleState(0, 30.0, 0.0, 0.0, 10.0, 10.0, 0.0, 5.0, 2.0, ("a", "b", 0), True, False)
+    wrong_way = _track(1, 50.0, -30.0, 0.0, -0.5, 3.0)      # young: 0.5 < 2 x 3 m/s
+    own_road = _track(2, 120.0, 40.0, 3.0, 3.0, 0.5)        # on the diagonal lane of a -> b
+    far_off = _track(3, 120.0, -45.0, 0.0, 5.0, 0.5)        # 70 m from the crossing lane
+    broken = _track(4, 50.0, -40.0, float("nan"), 1.0, 0.5)
+    bare = dataclasses.replace(_track(5, 50.0, -35.0, 0.0, 2.0, 0.5), forecasts=None, forecast_probs=None, forecast_origin=None)
+    tracks = [wrong_way, own_road, far_off, broken, bare]
+    obstacles = tracks_to_obstacles(tracks, 30, 0.1, forecast_source="anchored")
+    out = {o.obstacle_id: o for o in crossing_worst_case_modes(obstacles, tracks, road, ego, 30, 0.1, 0.8, 1.0, 0.3)}
+    for untouched in (2, 3, 4):
+        assert out[untouched] is obstacles[untouched - 1]
+    t = 0.1 * np.arange(1, 31)
+    mode = out[1].forecasts[-1]
+    np.testing.assert_allclose(mode.positions, np.stack([np.full(30, 50.0), -30.0 + 8.0 * t], 1), atol=1e-9)
+    # The constant-velocity forecast of a track without modes keeps probability 1 - 0.3; the
+    # worst-case mode, alone beside it, gets 0.3.
+    assert [f.probability for f in out[5].forecasts] == pytest.approx([0.7, 0.3])
+    # The yield check looks at the new mode: three paths for the anchored track (0.42, 0.28 and
+    # 0.3 are all >= 0.25), where it had two.
+    assert len(list(_yield_paths([out[1]], t))) == len(list(_yield_paths([obstacles[0]], t))) + 1 == 3
+
+
+def test_full_stack_passes_the_crossing_settings_to_the_worst_case_modes(monkeypatch):
+    """The switch: on, every frame's obstacles go through crossing_worst_case_modes with the
+    configured numbers; off (the default), never."""
+    import pipeline.full_stack as fs
+
+    calls = []
+
+    def spy(obstacles, tracks, road, ego, steps, dt, fraction, standing, probability):
+        calls.append((steps, dt, fraction, standing, probability))
+        return obstacles
+
+    monkeypatch.setattr(fs, "crossing_worst_case_modes", spy)
+    for overrides, expect in (((), 0), (("perception.crossing_worst_case=true", "perception.crossing_speed_fraction=0.5",
+                                          "perception.crossing_mode_probability=0.4"), 3)):
+        calls.clear()
+        config = load_stack_config(None, ("mpc.solver.compile_functions=false",) + overrides)
+        agent = FullStackAgent("full", ScriptedPerception(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
+        run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=3)
+        assert len(calls) == expect
+        if expect:
+            assert calls[0] == (30, pytest.approx(0.1), 0.5, 1.0, 0.4)
