@@ -17,7 +17,7 @@ from planner.control import ControllerConfig, TrajectoryController
 from planner.idm import IdmConfig, IdmPlanner
 from planner.config import MpcConfig, SmootherConfig
 from planner.smoothing import SmoothingStatus, TrajectorySmoother
-from planner.types import Planner, PlanStatus, Trajectory
+from planner.types import YIELD_MIN_MODE_PROBABILITY, Planner, PlanStatus, Trajectory
 from pipeline.convert import ground_truth_obstacles, planning_input
 from pipeline.tracker import TrackerConfig
 from sims.camera import CameraRigConfig
@@ -119,8 +119,6 @@ class PerceptionStackConfig:
             raise ValueError(f"perception.crossing_speed_fraction must be in [0, 2], got {self.crossing_speed_fraction}")
         if not (math.isfinite(self.crossing_standing_mps) and self.crossing_standing_mps >= 0):
             raise ValueError(f"perception.crossing_standing_mps must be finite and >= 0, got {self.crossing_standing_mps}")
-        from planner.mpc import YIELD_MIN_MODE_PROBABILITY  # here: planner.mpc loads CasADi
-
         if not YIELD_MIN_MODE_PROBABILITY <= self.crossing_mode_probability < 1.0:
             # Less likely modes are not checked by the MPC's yield check: the mode would do nothing there.
             raise ValueError(f"perception.crossing_mode_probability must be in [{YIELD_MIN_MODE_PROBABILITY}, 1), got {self.crossing_mode_probability}")

@@ -57,6 +57,7 @@ from planner.control import steering_limit_for_lateral_accel
 from planner.costs import ACC, PSI, STEER, V, SymbolicProblem, get_cost_term
 from planner.numeric import Evaluator, compile_function
 from planner.types import (
+    YIELD_MIN_MODE_PROBABILITY,
     EgoState,
     Forecast,
     LanePath,
@@ -690,7 +691,6 @@ YIELD_LOOKAHEAD_S = 5.0  # [s] look-ahead for crossing conflicts (forecasts, con
 YIELD_BUFFER_S = 2.0  # [s] the ego passes a conflict point this long before or after a car
 YIELD_DECEL_MPS2 = 1.5  # [m/s^2] the speed target lets the ego stop before the conflict at this
 YIELD_COMMIT_DECEL_MPS2 = 4.0  # [m/s^2] yield while a stop at this is still possible, else go on
-YIELD_MIN_MODE_PROBABILITY = 0.25  # forecast modes this likely (and always the first) are checked for conflicts
 
 
 def _yield_paths(obstacles, t: np.ndarray):

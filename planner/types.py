@@ -45,6 +45,12 @@ class EgoState:
         return bool(np.all(np.isfinite([self.x, self.y, self.heading, self.speed, self.acceleration, self.steering])))
 
 
+# Forecast modes at least this likely (and every obstacle's first) are the ones the MPC checks
+# for crossing conflicts and planned collisions (planner.mpc); a stack that adds a mode for
+# those checks to see must give it at least this.
+YIELD_MIN_MODE_PROBABILITY = 0.25
+
+
 @dataclass(frozen=True)
 class Forecast:
     """One predicted future of an obstacle: positions (M, 2) [m] at t = dt_s * (1..M), headings (M,)
