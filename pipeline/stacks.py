@@ -99,7 +99,13 @@ class PerceptionStackConfig:
     # crossing_mode_probability, along that lane at crossing_speed_fraction of its speed limit
     # (or its own speed plus two standard deviations, when faster), unless its speed plus two
     # standard deviations is below crossing_standing_mps [m/s].
-    crossing_worst_case: bool = False
+    # On by default since stop 28: on the 400 fresh junction episodes of seeds 150-249 (four
+    # scenarios, run after the switch was made on seeds 130-149) `full` crashed in 23 against 32
+    # without it, and crashed or left the road in 52 against 91 (sign test p = 6e-5), at a route
+    # completion of 0.674 against 0.707; outside the junctions it adds no mode and changed no
+    # episode (README, "Measured results"). The learned and hybrid stacks, which share this
+    # perception, get it too (not re-measured).
+    crossing_worst_case: bool = True
     crossing_speed_fraction: float = 0.8
     crossing_standing_mps: float = 1.0
     crossing_mode_probability: float = 0.3

@@ -363,7 +363,7 @@ def test_crossing_worst_case_modes_leave_out_what_is_not_a_crossing_car():
 
 def test_full_stack_passes_the_crossing_settings_to_the_worst_case_modes(monkeypatch):
     """The switch: on, every frame's obstacles go through crossing_worst_case_modes with the
-    configured numbers; off (the default), never."""
+    configured numbers (on is the default); off, never."""
     import pipeline.full_stack as fs
 
     calls = []
@@ -373,12 +373,14 @@ def test_full_stack_passes_the_crossing_settings_to_the_worst_case_modes(monkeyp
         return obstacles
 
     monkeypatch.setattr(fs, "crossing_worst_case_modes", spy)
-    for overrides, expect in (((), 0), (("perception.crossing_worst_case=true", "perception.crossing_speed_fraction=0.5",
-                                          "perception.crossing_mode_probability=0.4"), 3)):
+    for overrides, expect in ((("perception.crossing_worst_case=false",), 0), ((), 3),
+                              (("perception.crossing_speed_fraction=0.5", "perception.crossing_mode_probability=0.4"), 3)):
         calls.clear()
         config = load_stack_config(None, ("mpc.solver.compile_functions=false",) + overrides)
         agent = FullStackAgent("full", ScriptedPerception(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
         run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=3)
         assert len(calls) == expect
-        if expect:
+        if expect and overrides:
             assert calls[0] == (30, pytest.approx(0.1), 0.5, 1.0, 0.4)
+        elif expect:
+            assert calls[0] == (30, pytest.approx(0.1), 0.8, 1.0, 0.3)  # the defaults
