@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the small held-out set (default: recorded into ABLATION/small_heldout)")
 
     cmp_ = sub.add_parser("compare", help="side-by-side tables and plots of evaluate folders (or of stacks it runs itself)")
-    cmp_.add_argument("folders", nargs="*", type=Path, help="result folders of egoflow evaluate")
+    cmp_.add_argument("folders", nargs="*", type=Path, help="result folders of egoflow evaluate; DIR+DIR pools folders of one stack (seed chunks run apart) into one column")
     cmp_.add_argument("--out", required=True, type=Path)
     cmp_.add_argument("--stacks", default=None, help="comma-separated stacks to evaluate first, into OUT/runs/<stack> (resumable)")
     cmp_.add_argument("--scenario", type=_scenario_list, default=None, help="with --stacks: scenarios (default: the whole suite)")
@@ -334,7 +334,9 @@ def _ship(args) -> int:
 def _compare(args) -> int:
     from pipeline.compare import markdown, run_compare
 
-    folders = list(args.folders)
+    from pipeline.compare import parse_group
+
+    folders = [parse_group(f) for f in args.folders]
     if args.stacks:
         from pipeline.evaluate import EvaluateRequest, run_evaluate, validate
         from pipeline.stacks import validate_stack_name
@@ -349,7 +351,7 @@ def _compare(args) -> int:
             validate(req)
         for req in requests:
             run_evaluate(req, progress=not args.no_progress)
-            folders.append(req.out)
+            folders.append((req.out,))
     if not folders:
         raise ValueError("compare needs result folders or --stacks")
     comp = run_compare(folders, args.out)

@@ -1,5 +1,5 @@
 """`egoflow compare DIR DIR ... --out DIR`: side-by-side tables (Markdown, HTML) of evaluation
-folders with the spread across seeded episodes, and the plots a person would rather look at:
+folders (`DIR+DIR` pools folders of one stack into one column) with the spread across seeded episodes, and the plots a person would rather look at:
 metric bars with error bars, FCP-diamond distributions, the same seeded episode overlaid under
 each stack, latency per stage."""
 
@@ -67,6 +67,53 @@ def load_result_folder(folder: Path) -> tuple[dict, list[dict]]:
     return summary, episodes
 
 
+def parse_group(spec) -> tuple[Path, ...]:
+    """One column of a comparison: an evaluate folder, or several joined with '+' (chunks of
+    seeds run apart, pooled into one column)."""
+    parts = tuple(Path(p) for p in str(spec).split("+") if p)
+    if not parts:
+        raise ResultsError(f"compare: '{spec}' names no result folder")
+    return parts
+
+
+def load_result_group(parts) -> tuple[dict, list[dict], list[Path]]:
+    """(summary, episodes, the folder of each episode) of one or more evaluate folders of one
+    stack, pooled. The stack must be the same in each, and no episode (scenario, seed) may be
+    in two. A pooled summary's scenarios are in first-seen order; its latency per stage is the
+    median over the episodes of each one's median and p95 (the frames' own values stay in their
+    folders); its metrics are each folder's, by folder."""
+    parts = tuple(Path(p) for p in ((parts,) if isinstance(parts, (str, Path)) else parts))
+    loaded = [load_result_folder(p) for p in parts]
+    if len(loaded) == 1:
+        summary, episodes = loaded[0]
+        return summary, episodes, [parts[0]] * len(episodes)
+    stacks = {summary["stack"] for summary, _ in loaded}
+    if len(stacks) > 1:
+        raise ResultsError(f"compare: {'+'.join(map(str, parts))} pools different stacks ({', '.join(sorted(stacks))})")
+    episodes, where, seen, scenarios = [], [], {}, []
+    for folder, (summary, eps) in zip(parts, loaded):
+        for sc in summary["scenarios"]:
+            if sc not in scenarios:
+                scenarios.append(sc)
+        for e in eps:
+            key = (e["scenario"], e["seed"])
+            if key in seen:
+                raise ResultsError(f"compare: {e['scenario']} seed {e['seed']} is in both {seen[key]} and {folder}")
+            seen[key] = folder
+            episodes.append(e)
+            where.append(folder)
+    latency: dict = {}
+    for stage in LATENCY_STAGES:
+        per = [e.get("latency_ms", {}).get(stage) or {} for e in episodes]
+        med = [v["median"] for v in per if v.get("median") is not None]
+        p95 = [v["p95"] for v in per if v.get("p95") is not None]
+        if med:
+            latency[stage] = {"median": float(np.median(med)), "p95": float(np.median(p95)) if p95 else None}
+    summary = {"stack": stacks.pop(), "scenarios": scenarios, "latency_ms": latency,
+               "metrics": {str(folder): summary["metrics"] for folder, (summary, _) in zip(parts, loaded)}}
+    return summary, episodes, where
+
+
 def _stats(values: list[float]) -> dict:
     arr = np.asarray([v for v in values if np.isfinite(v)], dtype=float)
     if arr.size == 0:
@@ -98,10 +145,12 @@ def _crash_counts(episodes: list[dict]) -> dict:
     return {"crashed": k, "episodes": n, "rate": k / n if n else None, "wilson95": [lo, hi] if n else None}
 
 
-def comparison(folders: list[Path]) -> dict:
+def comparison(folders: list) -> dict:
+    """Each entry of folders is a column: a folder, or a tuple of folders pooled (parse_group)."""
     stacks = []
     for folder in folders:
-        summary, episodes = load_result_folder(folder)
+        summary, episodes, _ = load_result_group(folder)
+        folder = "+".join(str(p) for p in ((folder,) if isinstance(folder, (str, Path)) else folder))
         scenarios = summary["scenarios"]
         rows = {"all": {m: _stats([fn(e) for e in episodes]) for m, (fn, _) in EPISODE_VALUES.items()}}
         for sc in scenarios:
@@ -113,7 +162,7 @@ def comparison(folders: list[Path]) -> dict:
     if len(set(names)) != len(names):
         # Same stack twice (e.g. feedback on/off): tell them apart by folder name.
         for s in stacks:
-            s["stack"] = f"{s['stack']} ({Path(s['folder']).name})"
+            s["stack"] = f"{s['stack']} ({'+'.join(Path(p).name for p in s['folder'].split('+'))})"
     return {"stacks": stacks}
 
 
@@ -191,7 +240,7 @@ def plot_bars(comp: dict, out: Path) -> Path:
 def plot_fcp(comp: dict, folders: list[Path], out: Path) -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), sharey=True)
     for i, folder in enumerate(folders):
-        _, episodes = load_result_folder(folder)
+        _, episodes, _ = load_result_group(folder)
         for ax, q in zip(axes, ("q1", "q2", "q3")):
             vals = [c["response_frames"][q] for e in episodes for c in e["commands"]]
             ax.hist(vals, bins=np.arange(0, 52, 2), alpha=0.5, label=comp["stacks"][i]["stack"], color=f"C{i}")
@@ -208,10 +257,10 @@ def plot_fcp(comp: dict, folders: list[Path], out: Path) -> Path:
 def plot_overlay(comp: dict, folders: list[Path], out: Path) -> list[Path]:
     """Per scenario, the lowest common seed's ego path under every stack."""
     paths = []
-    loaded = [load_result_folder(f) for f in folders]
-    scenarios = sorted({e["scenario"] for _, eps in loaded for e in eps})
+    loaded = [load_result_group(f) for f in folders]
+    scenarios = sorted({e["scenario"] for _, eps, _ in loaded for e in eps})
     for sc in scenarios:
-        seeds = [set(e["seed"] for e in eps if e["scenario"] == sc) for _, eps in loaded]
+        seeds = [set(e["seed"] for e in eps if e["scenario"] == sc) for _, eps, _ in loaded]
         common = set.intersection(*seeds) if seeds else set()
         if not common:
             continue
@@ -219,9 +268,10 @@ def plot_overlay(comp: dict, folders: list[Path], out: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(9, 4))
         _draw_road(ax, _road_for(sc, seed))
         lo, hi = np.array([np.inf, np.inf]), np.array([-np.inf, -np.inf])
-        for i, (folder, (_, eps)) in enumerate(zip(folders, loaded)):
-            e = next(e for e in eps if e["scenario"] == sc and e["seed"] == seed)
-            trace = load_trace(folder, e)
+        for i, (_, eps, where) in enumerate(loaded):
+            j = next(j for j, e in enumerate(eps) if e["scenario"] == sc and e["seed"] == seed)
+            e = eps[j]
+            trace = load_trace(where[j], e)
             if trace is None:
                 continue
             ego = trace["ego"]

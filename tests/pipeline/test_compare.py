@@ -79,3 +79,31 @@ def test_rate_bars_use_the_wilson_interval_and_never_run_below_zero():
     zero = {"mean": 0.0, "std": 0.0, "ci95": 0.0, "n": 80}
     for metric in ("collision_rate", "offroad_rate", "comfort_rate"):
         assert bar_error(zero, metric) == (0.0, wilson_interval(0, 80)[1])
+
+
+def test_folders_joined_with_plus_are_pooled_into_one_column(two_folders, tmp_path):
+    """Seed chunks of one stack run apart pool into one column: their episodes together, the
+    traces still found in their own folders; the same episode twice, or two stacks, is an error."""
+    import json
+    import shutil
+
+    more = tmp_path / "a_seed2"
+    assert main(["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "2", "--seed", "2", "--max-steps", "20",
+                 "--no-progress", "--out", str(more)]) == 0
+    assert main(["compare", f"{two_folders[0]}+{more}", str(two_folders[1]), "--out", str(tmp_path / "pooled")]) == 0
+    comp = json.loads((tmp_path / "pooled" / "comparison.json").read_text())
+    pooled, single = comp["stacks"]
+    assert pooled["episodes"] == 4 and single["episodes"] == 2
+    assert pooled["crashes"]["episodes"] == 4
+    assert pooled["folder"] == f"{two_folders[0]}+{more}"
+    assert pooled["latency_ms"]["total"]["median"] > 0
+    assert (tmp_path / "pooled" / "overlay_highway.png").stat().st_size > 0
+    with pytest.raises(ResultsError, match="highway seed 0 is in both"):
+        run_compare([(two_folders[0], two_folders[1])], tmp_path / "dup")
+    other = tmp_path / "other_stack"
+    shutil.copytree(more, other)
+    summary = json.loads((other / "summary.json").read_text())
+    (other / "summary.json").write_text(json.dumps({**summary, "stack": "mpc-gt"}))
+    with pytest.raises(ResultsError, match="pools different stacks"):
+        run_compare([(two_folders[0], other)], tmp_path / "mixed")
+    assert not (tmp_path / "dup").exists() and not (tmp_path / "mixed").exists()
