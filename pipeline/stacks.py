@@ -101,7 +101,7 @@ class PerceptionStackConfig:
     # standard deviations is below crossing_standing_mps [m/s].
     # On by default since stop 28: on the 400 fresh junction episodes of seeds 150-249 (four
     # scenarios, run after the switch was made on seeds 130-149) `full` crashed in 23 against 32
-    # without it, and crashed or left the road in 52 against 91 (sign test p = 6e-5), at a route
+    # without it, and crashed or ended off the road in 52 against 91 (sign test p = 6e-5), at a route
     # completion of 0.674 against 0.707; outside the junctions it adds no mode and changed no
     # episode (README, "Measured results"). The learned and hybrid stacks, which share this
     # perception, get it too (not re-measured).
