@@ -69,7 +69,10 @@ def load_result_folder(folder: Path) -> tuple[dict, list[dict]]:
 
 def parse_group(spec) -> tuple[Path, ...]:
     """One column of a comparison: an evaluate folder, or several joined with '+' (chunks of
-    seeds run apart, pooled into one column)."""
+    seeds of one stack run apart, pooled into one column). An existing folder whose name holds
+    a '+' is that folder."""
+    if Path(str(spec)).exists():
+        return (Path(str(spec)),)
     parts = tuple(Path(p) for p in str(spec).split("+") if p)
     if not parts:
         raise ResultsError(f"compare: '{spec}' names no result folder")
@@ -77,19 +80,23 @@ def parse_group(spec) -> tuple[Path, ...]:
 
 
 def load_result_group(parts) -> tuple[dict, list[dict], list[Path]]:
-    """(summary, episodes, the folder of each episode) of one or more evaluate folders of one
-    stack, pooled. The stack must be the same in each, and no episode (scenario, seed) may be
-    in two. A pooled summary's scenarios are in first-seen order; its latency per stage is the
-    median over the episodes of each one's median and p95 (the frames' own values stay in their
-    folders); its metrics are each folder's, by folder."""
+    """(summary, episodes, the folder of each episode) of one or more evaluate folders, pooled.
+    The folders must hold one stack run with one config (seed chunks of one evaluate command),
+    and no episode (scenario, seed) may be in two. A pooled summary's scenarios are in
+    first-seen order; its latency per stage is computed from every episode's frames, as
+    `pipeline.results.summarize` does for one folder; its "metrics" maps each folder to its own."""
     parts = tuple(Path(p) for p in ((parts,) if isinstance(parts, (str, Path)) else parts))
     loaded = [load_result_folder(p) for p in parts]
     if len(loaded) == 1:
         summary, episodes = loaded[0]
         return summary, episodes, [parts[0]] * len(episodes)
+    name = "+".join(map(str, parts))
     stacks = {summary["stack"] for summary, _ in loaded}
     if len(stacks) > 1:
-        raise ResultsError(f"compare: {'+'.join(map(str, parts))} pools different stacks ({', '.join(sorted(stacks))})")
+        raise ResultsError(f"compare: {name} pools different stacks ({', '.join(sorted(stacks))})")
+    configs = [summary.get("config") for summary, _ in loaded]
+    if any(c != configs[0] for c in configs[1:]):
+        raise ResultsError(f"compare: {name} pools folders run with different configs (pool seed chunks of one command only)")
     episodes, where, seen, scenarios = [], [], {}, []
     for folder, (summary, eps) in zip(parts, loaded):
         for sc in summary["scenarios"]:
@@ -102,14 +109,15 @@ def load_result_group(parts) -> tuple[dict, list[dict], list[Path]]:
             seen[key] = folder
             episodes.append(e)
             where.append(folder)
-    latency: dict = {}
-    for stage in LATENCY_STAGES:
-        per = [e.get("latency_ms", {}).get(stage) or {} for e in episodes]
-        med = [v["median"] for v in per if v.get("median") is not None]
-        p95 = [v["p95"] for v in per if v.get("p95") is not None]
-        if med:
-            latency[stage] = {"median": float(np.median(med)), "p95": float(np.median(p95)) if p95 else None}
-    summary = {"stack": stacks.pop(), "scenarios": scenarios, "latency_ms": latency,
+    samples: dict[str, list[float]] = {stage: [] for stage in LATENCY_STAGES}
+    for folder, e in zip(where, episodes):
+        trace = load_trace(folder, e)
+        for stage in LATENCY_STAGES:
+            arr = None if trace is None else trace.get(f"latency_{stage}")
+            if arr is not None:
+                samples[stage].extend(float(v) for v in arr if np.isfinite(v))
+    latency = {stage: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for stage, v in samples.items() if v}
+    summary = {"stack": stacks.pop(), "scenarios": scenarios, "latency_ms": latency, "config": configs[0],
                "metrics": {str(folder): summary["metrics"] for folder, (summary, _) in zip(parts, loaded)}}
     return summary, episodes, where
 
@@ -148,21 +156,23 @@ def _crash_counts(episodes: list[dict]) -> dict:
 def comparison(folders: list) -> dict:
     """Each entry of folders is a column: a folder, or a tuple of folders pooled (parse_group)."""
     stacks = []
-    for folder in folders:
-        summary, episodes, _ = load_result_group(folder)
-        folder = "+".join(str(p) for p in ((folder,) if isinstance(folder, (str, Path)) else folder))
+    for group in folders:
+        summary, episodes, _ = load_result_group(group)
+        group = (group,) if isinstance(group, (str, Path)) else tuple(group)
+        folder = "+".join(str(p) for p in group)
+        label = Path(group[0]).name + (f" +{len(group) - 1}" if len(group) > 1 else "")
         scenarios = summary["scenarios"]
         rows = {"all": {m: _stats([fn(e) for e in episodes]) for m, (fn, _) in EPISODE_VALUES.items()}}
         for sc in scenarios:
             sub = [e for e in episodes if e["scenario"] == sc]
             rows[sc] = {m: _stats([fn(e) for e in sub]) for m, (fn, _) in EPISODE_VALUES.items()}
-        stacks.append({"folder": str(folder), "stack": summary["stack"], "scenarios": scenarios, "episodes": len(episodes),
+        stacks.append({"folder": folder, "label": label, "stack": summary["stack"], "scenarios": scenarios, "episodes": len(episodes),
                        "rows": rows, "crashes": _crash_counts(episodes), "latency_ms": summary.get("latency_ms", {}), "summary_metrics": summary["metrics"]})
     names = [s["stack"] for s in stacks]
     if len(set(names)) != len(names):
         # Same stack twice (e.g. feedback on/off): tell them apart by folder name.
         for s in stacks:
-            s["stack"] = f"{s['stack']} ({'+'.join(Path(p).name for p in s['folder'].split('+'))})"
+            s["stack"] = f"{s['stack']} ({s['label']})"
     return {"stacks": stacks}
 
 

@@ -1,6 +1,7 @@
 """compare: two tiny result folders give the tables and images; bad folders are named."""
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -81,29 +82,50 @@ def test_rate_bars_use_the_wilson_interval_and_never_run_below_zero():
         assert bar_error(zero, metric) == (0.0, wilson_interval(0, 80)[1])
 
 
-def test_folders_joined_with_plus_are_pooled_into_one_column(two_folders, tmp_path):
-    """Seed chunks of one stack run apart pool into one column: their episodes together, the
-    traces still found in their own folders; the same episode twice, or two stacks, is an error."""
+def test_folders_joined_with_plus_are_pooled_into_one_column(two_folders, tmp_path, monkeypatch):
+    """Seed chunks of one stack run apart pool into one column: their episodes together, each
+    trace read from its own folder, the latency from every frame; the same episode twice, two
+    stacks or two configs are refused."""
     import json
     import shutil
+
+    import pipeline.compare as compare
 
     more = tmp_path / "a_seed2"
     assert main(["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "2", "--seed", "2", "--max-steps", "20",
                  "--no-progress", "--out", str(more)]) == 0
-    assert main(["compare", f"{two_folders[0]}+{more}", str(two_folders[1]), "--out", str(tmp_path / "pooled")]) == 0
+    read = []
+    real_load_trace = compare.load_trace
+    monkeypatch.setattr(compare, "load_trace", lambda folder, e: read.append((Path(folder), e["seed"])) or real_load_trace(folder, e))
+    # The overlay's common seed (0) lies in the pooled column's second folder.
+    assert main(["compare", f"{more}+{two_folders[0]}", str(two_folders[1]), "--out", str(tmp_path / "pooled")]) == 0
     comp = json.loads((tmp_path / "pooled" / "comparison.json").read_text())
     pooled, single = comp["stacks"]
     assert pooled["episodes"] == 4 and single["episodes"] == 2
     assert pooled["crashes"]["episodes"] == 4
-    assert pooled["folder"] == f"{two_folders[0]}+{more}"
-    assert pooled["latency_ms"]["total"]["median"] > 0
+    assert pooled["folder"] == f"{more}+{two_folders[0]}" and pooled["label"] == "a_seed2 +1"
+    assert (Path(two_folders[0]), 0) in read and (Path(more), 0) not in read
+    # The pooled latency is that of all frames: between the two folders' own medians.
+    meds = [json.loads((f / "summary.json").read_text())["latency_ms"]["total"]["median"] for f in (more, two_folders[0])]
+    assert min(meds) <= pooled["latency_ms"]["total"]["median"] <= max(meds)
     assert (tmp_path / "pooled" / "overlay_highway.png").stat().st_size > 0
+    twin = tmp_path / "a_again"
+    shutil.copytree(two_folders[0], twin)
     with pytest.raises(ResultsError, match="highway seed 0 is in both"):
-        run_compare([(two_folders[0], two_folders[1])], tmp_path / "dup")
+        run_compare([(two_folders[0], twin)], tmp_path / "dup")
+    with pytest.raises(ResultsError, match="different configs"):
+        run_compare([(more, two_folders[1])], tmp_path / "configs")  # idm.cruise_speed_mps differs
     other = tmp_path / "other_stack"
     shutil.copytree(more, other)
     summary = json.loads((other / "summary.json").read_text())
     (other / "summary.json").write_text(json.dumps({**summary, "stack": "mpc-gt"}))
     with pytest.raises(ResultsError, match="pools different stacks"):
         run_compare([(two_folders[0], other)], tmp_path / "mixed")
-    assert not (tmp_path / "dup").exists() and not (tmp_path / "mixed").exists()
+    for out in ("dup", "configs", "mixed"):
+        assert not (tmp_path / out).exists()
+    # An existing folder whose name holds a '+' is one folder.
+    plus = tmp_path / "x+y"
+    shutil.copytree(more, plus)
+    assert compare.parse_group(str(plus)) == (plus,)
+    with pytest.raises(ResultsError, match="names no result folder"):
+        compare.parse_group("+")
