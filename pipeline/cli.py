@@ -332,9 +332,7 @@ def _ship(args) -> int:
 
 
 def _compare(args) -> int:
-    from pipeline.compare import markdown, run_compare
-
-    from pipeline.compare import parse_group
+    from pipeline.compare import markdown, parse_group, run_compare
 
     folders = [parse_group(f) for f in args.folders]
     if args.stacks:

@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.report import _draw_road, _road_for  # noqa: E402
-from pipeline.results import LATENCY_STAGES, ResultsError, load_trace, write_json  # noqa: E402
+from pipeline.results import LATENCY_STAGES, ResultsError, load_trace, trace_latency, write_json  # noqa: E402
 
 # (metric, per-episode value, "higher is better")
 EPISODE_VALUES = {
@@ -79,13 +79,18 @@ def parse_group(spec) -> tuple[Path, ...]:
     return parts
 
 
+def _as_group(column) -> tuple[Path, ...]:
+    """A comparison column as a tuple of folders: one folder, or the folders pooled."""
+    return (Path(column),) if isinstance(column, (str, Path)) else tuple(Path(p) for p in column)
+
+
 def load_result_group(parts) -> tuple[dict, list[dict], list[Path]]:
     """(summary, episodes, the folder of each episode) of one or more evaluate folders, pooled.
     The folders must hold one stack run with one config (seed chunks of one evaluate command),
     and no episode (scenario, seed) may be in two. A pooled summary's scenarios are in
-    first-seen order; its latency per stage is computed from every episode's frames, as
-    `pipeline.results.summarize` does for one folder; its "metrics" maps each folder to its own."""
-    parts = tuple(Path(p) for p in ((parts,) if isinstance(parts, (str, Path)) else parts))
+    first-seen order; its latency per stage is computed from every episode's frames
+    (`pipeline.results.trace_latency`, as for one folder); its "metrics" maps each folder to its own."""
+    parts = _as_group(parts)
     loaded = [load_result_folder(p) for p in parts]
     if len(loaded) == 1:
         summary, episodes = loaded[0]
@@ -109,15 +114,7 @@ def load_result_group(parts) -> tuple[dict, list[dict], list[Path]]:
             seen[key] = folder
             episodes.append(e)
             where.append(folder)
-    samples: dict[str, list[float]] = {stage: [] for stage in LATENCY_STAGES}
-    for folder, e in zip(where, episodes):
-        trace = load_trace(folder, e)
-        for stage in LATENCY_STAGES:
-            arr = None if trace is None else trace.get(f"latency_{stage}")
-            if arr is not None:
-                samples[stage].extend(float(v) for v in arr if np.isfinite(v))
-    latency = {stage: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for stage, v in samples.items() if v}
-    summary = {"stack": stacks.pop(), "scenarios": scenarios, "latency_ms": latency, "config": configs[0],
+    summary = {"stack": stacks.pop(), "scenarios": scenarios, "latency_ms": trace_latency(zip(where, episodes)), "config": configs[0],
                "metrics": {str(folder): summary["metrics"] for folder, (summary, _) in zip(parts, loaded)}}
     return summary, episodes, where
 
@@ -158,7 +155,7 @@ def comparison(folders: list) -> dict:
     stacks = []
     for group in folders:
         summary, episodes, _ = load_result_group(group)
-        group = (group,) if isinstance(group, (str, Path)) else tuple(group)
+        group = _as_group(group)
         folder = "+".join(str(p) for p in group)
         label = Path(group[0]).name + (f" +{len(group) - 1}" if len(group) > 1 else "")
         scenarios = summary["scenarios"]

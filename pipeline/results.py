@@ -207,17 +207,23 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[str], seed: int, n_episodes: int, dt_s: float, config: dict) -> dict:
-    """summary.json: overall and per-scenario metrics, exact latency statistics from the traces."""
-    latency_samples: dict[str, list[float]] = {s: [] for s in LATENCY_STAGES}
-    for e in episodes:
-        trace = load_trace(out_dir, e)
+def trace_latency(located_episodes) -> dict:
+    """Latency per stage, {stage: {"median", "p95"}} [ms], over every frame of the traces of
+    (result folder, episode) pairs; an episode without a trace adds nothing."""
+    samples: dict[str, list[float]] = {s: [] for s in LATENCY_STAGES}
+    for folder, e in located_episodes:
+        trace = load_trace(folder, e)
         if trace is None:
             continue
         for stage in LATENCY_STAGES:
             arr = trace.get(f"latency_{stage}")
             if arr is not None:
-                latency_samples[stage].extend(float(v) for v in arr if np.isfinite(v))
+                samples[stage].extend(float(v) for v in arr if np.isfinite(v))
+    return {stage: _stage_stats(v) for stage, v in samples.items()}
+
+
+def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[str], seed: int, n_episodes: int, dt_s: float, config: dict) -> dict:
+    """summary.json: overall and per-scenario metrics, exact latency statistics from the traces."""
     per_scenario = {}
     for name in scenarios:
         subset = [e for e in episodes if e["scenario"] == name]
@@ -237,7 +243,7 @@ def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[s
         "seed": seed,
         "versions": package_versions(),
         "metrics": aggregate(episodes, dt_s),
-        "latency_ms": {stage: _stage_stats(v) for stage, v in latency_samples.items()},
+        "latency_ms": trace_latency((out_dir, e) for e in episodes),
         "per_scenario": per_scenario,
         "never_complied_commands": never,
         "config": config,
