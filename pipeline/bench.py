@@ -36,6 +36,32 @@ def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, step
     }
 
 
+def bench_crossing_switch(scenario: str = "intersection-left", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
+    """What `perception.crossing_worst_case` costs the `full` step: the same junction episode
+    with the switch off and on, taking turns (off, on, off, on, ...), so both see the machine
+    of the same minutes. The runs' plans differ (the switch changes what the MPC sees), so the
+    step ratio is the whole stack's; the tracker stage, where the switch runs, is its own."""
+    from pipeline.evaluate import load_stack_config
+    from pipeline.stacks import build_stack
+    from sims.runner import run_episode
+    from sims.scenarios import get_scenario
+
+    frames: dict[str, dict[str, list[float]]] = {"off": {"total": [], "tracker": []}, "on": {"total": [], "tracker": []}}
+    for _ in range(repeats):
+        for key, value in (("off", "false"), ("on", "true")):
+            agent = build_stack("full", load_stack_config(None, (f"perception.crossing_worst_case={value}",)))
+            record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=agent.sensor_fn, max_steps=steps)
+            for stage in ("total", "tracker"):
+                frames[key][stage].extend(f.latency_ms[stage] for f in record.frames if stage in f.latency_ms)
+    out: dict = {"scenario": scenario, "seed": seed, "frames_each": len(frames["on"]["total"])}
+    for key in ("off", "on"):
+        for stage in ("total", "tracker"):
+            med, p95 = _stats(frames[key][stage])
+            out[f"{key}_{stage}_median_ms"], out[f"{key}_{stage}_p95_ms"] = med, p95
+    out["step_ratio_median"] = out["on_total_median_ms"] / out["off_total_median_ms"]
+    return out
+
+
 MPC_PROBLEMS = Path(__file__).resolve().parent.parent / "results" / "mpc_bench" / "problems.pkl"
 MPC_RECORD_SCENARIOS = ("highway-dense", "merge", "roundabout", "intersection-left")
 MPC_KEYS = ("sqp_osqp_median_ms", "sqp_osqp_p95_ms", "ipopt_median_ms", "ipopt_p95_ms", "speedup_median", "speedup_p95",
@@ -94,6 +120,8 @@ def run_bench(out: Path, quick: bool = False) -> dict:
 
     best = best_available_stack()
     result.update(bench_closed_loop(best, steps=40 if quick else 150))
+    if best == "full":
+        result["crossing_switch"] = bench_crossing_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
     write_json(out / "bench.json", result)
     (out / "bench.md").write_text(markdown(result))
     return result

@@ -1,0 +1,15 @@
+"""The crossing switch's bench case runs the switch off and on and reports both (no timing
+assertions: bench, not tests)."""
+
+import numpy as np
+
+from pipeline.bench import bench_crossing_switch
+
+
+def test_crossing_switch_case_reports_both_settings():
+    out = bench_crossing_switch(steps=3, repeats=1)
+    assert out["scenario"] == "intersection-left" and out["frames_each"] == 3
+    for key in ("off", "on"):
+        for stage in ("total", "tracker"):
+            assert 0 < out[f"{key}_{stage}_median_ms"] <= out[f"{key}_{stage}_p95_ms"]
+    assert np.isclose(out["step_ratio_median"], out["on_total_median_ms"] / out["off_total_median_ms"])
