@@ -284,7 +284,15 @@ class Tracker:
             else:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             velocity_known = tr.velocity_known or d.velocity_known
-            yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
+            if d.velocity_known and not tr.velocity_known:
+                # The yaw restarts too: a one-frame history leaves it unmeasured like the
+                # velocity (highway-dense seeds 227, 228 and 233: every car of the first frame
+                # came out 1.5-2.5 rad off, the next frame's within 0.05). Smoothed from the
+                # first frame's, the car 10 m ahead in the ego's lane kept 0.8 rad for its
+                # whole short life, the MPC read it as leaving the lane and the ego ran into it.
+                yaw = float(wrap_angle(d.yaw))
+            else:
+                yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
             if velocity_known and self._heading_known(x, P):
                 yaw = math.atan2(x[3], x[2])
             a = cfg.size_smoothing

@@ -200,3 +200,21 @@ def test_a_first_frame_velocity_is_not_trusted():
     trusted = dataclasses.replace(first, vx=2.8, velocity_known=True)
     state, _ = tracker.step(tracker.step(TrackerState(), [trusted], 0.1)[0], [second], 0.1)
     assert Tracker.reported(state)[0].velocity[0] < 10.0
+
+
+def test_a_first_frame_yaw_is_not_smoothed_into_the_track():
+    """The first frame's yaw is no more measured than its velocity (highway-dense: every car of
+    frame 0 came out 1.5-2.5 rad off). At the first measured detection the track takes that
+    detection's yaw; afterwards the yaw is smoothed as usual."""
+    tracker = Tracker()
+    first = Detection(0.0, 0.0, 2.5, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
+    state, _ = tracker.step(TrackerState(), [first], 0.1)
+    state, _ = tracker.step(state, [_det(2.0, 0.0, vx=20.0, yaw=0.02)], 0.1)
+    (track,) = Tracker.reported(state)
+    assert track.yaw == pytest.approx(0.02)
+    state, _ = tracker.step(state, [_det(4.0, 0.0, vx=20.0, yaw=0.22)], 0.1)
+    assert Tracker.reported(state)[0].yaw == pytest.approx(0.02 + tracker.config.yaw_smoothing * 0.2)
+    # A track born from a measured detection smooths from its first frame on.
+    state, _ = tracker.step(TrackerState(), [_det(0.0, 0.0, vx=20.0, yaw=0.0)], 0.1)
+    state, _ = tracker.step(state, [_det(2.0, 0.0, vx=20.0, yaw=0.4)], 0.1)
+    assert state.tracks[0].yaw == pytest.approx(tracker.config.yaw_smoothing * 0.4)
