@@ -62,7 +62,7 @@ class Track:
     start and the velocity their constant-velocity part was built on (None with no forecasts);
     velocity_known: False while the track was only matched to detections without a measured
     velocity (its velocity is then a placeholder 0: the track is not confirmed, and at its first
-    match with a measured velocity its state restarts from that detection, as at a birth)."""
+    match with a measured velocity its state and yaw restart from that detection, as at a birth)."""
 
     track_id: int
     state: np.ndarray
