@@ -35,6 +35,12 @@ class RunConfig:
     forecast_horizon_s: float = 3.0
     path_ahead_m: float = 120.0
     path_behind_m: float = 10.0
+    # The privileged MPC stack (`mpc-gt`) with the `full` stack's worst-case modes for crossing
+    # traffic (perception.crossing_worst_case and its perception.crossing_* parameters) added to
+    # the ground-truth obstacles, their speeds taken as exact. Off by default: `mpc-gt` is the
+    # reference. On, it has the planning aid `full` has at junctions, so that a comparison of
+    # the two measures the perception alone (issue 6's "the perception's cost").
+    ground_truth_crossing_modes: bool = False
 
     def __post_init__(self) -> None:
         for name in ("obstacle_range_m", "forecast_horizon_s", "path_ahead_m"):
@@ -229,7 +235,11 @@ class PlannerAgent:
     def obstacles(self, obs: Observation, latency: dict[str, float], events: list[str]):
         """The obstacles the planner sees: ground truth here; the full stack overrides this
         with perception + tracking (and records their latency and faults)."""
-        return ground_truth_obstacles(obs, self.config.run.obstacle_range_m, self.config.run.forecast_horizon_s)
+        run = self.config.run
+        obstacles = ground_truth_obstacles(obs, run.obstacle_range_m, run.forecast_horizon_s)
+        if run.ground_truth_crossing_modes and not isinstance(self.planner, IdmPlanner) and obs.road is not None:
+            obstacles = ground_truth_crossing_modes(obstacles, obs, self.config)
+        return obstacles
 
     def scene_features(self, obs: Observation):
         """PlanningInput.features for learned planners; None here (no perception)."""
@@ -269,6 +279,22 @@ class PlannerAgent:
             events = events + tuple("planner:" + re.sub(r"\d+(\.\d+)?", "N", part.strip()) for part in result.stats.reason.split(";"))
         perceived = tuple((o.x, o.y, o.heading, o.length, o.width) for o in obstacles)
         return AgentOutput(Control(accel, steer), planned_path(traj), result.status.value, latency, events, perceived)
+
+
+def ground_truth_crossing_modes(obstacles, obs: Observation, config: StackConfig):
+    """`pipeline.full_stack.crossing_worst_case_modes` on ground truth: every vehicle is a track
+    whose state is exact (covariance 0, velocity known), so only a car slower than
+    perception.crossing_standing_mps is trusted to stand."""
+    from pipeline.full_stack import crossing_worst_case_modes  # full_stack imports this module
+    from pipeline.tracker import Track
+
+    tracks = [Track(track_id=v.vehicle_id, state=np.array([v.x, v.y, v.vx, v.vy], dtype=float), covariance=np.zeros((4, 4)),
+                    yaw=v.heading, length=v.length, width=v.width, score=1.0, hits=1, misses=0, age=0, confirmed=True)
+              for v in obs.others]
+    pc, run = config.perception, config.run
+    steps = int(round(run.forecast_horizon_s / obs.dt_s))
+    return crossing_worst_case_modes(obstacles, tracks, obs.road, obs.ego, steps, obs.dt_s, pc.crossing_speed_fraction,
+                                     pc.crossing_standing_mps, pc.crossing_mode_probability)
 
 
 def smooth_plan(smoother: TrajectorySmoother | None, result, current_accel: float) -> tuple[Trajectory, tuple[str, ...], bool]:

@@ -1,0 +1,27 @@
+"""The privileged stacks' switches (pipeline.stacks)."""
+
+from pipeline.evaluate import load_stack_config
+from pipeline.stacks import build_stack
+from sims.runner import run_episode
+from sims.scenarios import get_scenario
+
+
+def test_mpc_gt_takes_the_crossing_worst_case_modes_only_when_asked():
+    """run.ground_truth_crossing_modes gives `mpc-gt` the full stack's worst-case modes for
+    crossing traffic on its ground-truth obstacles (a mode more for a car on a lane crossing the
+    ego's way); off, the default, its obstacles keep their one lane-following forecast."""
+    added = {}
+    for on in (False, True):
+        agent = build_stack("mpc-gt", load_stack_config(None, (f"run.ground_truth_crossing_modes={str(on).lower()}",)))
+        counts = []
+        plain = agent.obstacles
+
+        def counted(obs, latency, events, plain=plain, counts=counts):
+            obstacles = plain(obs, latency, events)
+            counts.append(sum(len(o.forecasts) - 1 for o in obstacles))
+            return obstacles
+
+        agent.obstacles = counted
+        run_episode(get_scenario("intersection-left"), agent, 0, stack_name="mpc-gt", max_steps=40)
+        added[on] = sum(counts)
+    assert added[False] == 0 and added[True] > 0
