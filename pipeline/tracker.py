@@ -274,22 +274,23 @@ class Tracker:
         P0 = np.diag([cfg.position_noise_m**2, cfg.position_noise_m**2, 4.0 * cfg.velocity_noise_mps**2, 4.0 * cfg.velocity_noise_mps**2])
         for i, j in matches:
             tr, d = predicted[i], dets[j]
-            if d.velocity_known and not tr.velocity_known:
-                # The first measured velocity: the state restarts from this detection, as at a
-                # birth. (Filtering the position instead left it lagging the car by its first
-                # frame's motion -- 1 m at 25 m/s -- and the velocity then overshot by 11 %.)
+            # The first measured velocity: the state and the yaw restart from this detection, as
+            # at a birth. (Filtering the position instead left it lagging the car by its first
+            # frame's motion -- 1 m at 25 m/s -- and the velocity then overshot by 11 %. A
+            # one-frame history leaves the yaw unmeasured like the velocity: on highway-dense
+            # seeds 227, 228 and 233 every car of the first frame came out 1.5-2.5 rad off, the
+            # next frame's within 0.05; smoothed from the first frame's, the car 10 m ahead in
+            # the ego's lane kept 0.8 rad for its whole short life, the MPC read it as leaving
+            # the lane and the ego ran into it.)
+            restart = d.velocity_known and not tr.velocity_known
+            if restart:
                 x, P = np.array([d.x, d.y, d.vx, d.vy], dtype=float), P0.copy()
             elif cfg.measure_velocity and d.velocity_known:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y, d.vx, d.vy]), R, H)
             else:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             velocity_known = tr.velocity_known or d.velocity_known
-            if d.velocity_known and not tr.velocity_known:
-                # The yaw restarts too: a one-frame history leaves it unmeasured like the
-                # velocity (highway-dense seeds 227, 228 and 233: every car of the first frame
-                # came out 1.5-2.5 rad off, the next frame's within 0.05). Smoothed from the
-                # first frame's, the car 10 m ahead in the ego's lane kept 0.8 rad for its
-                # whole short life, the MPC read it as leaving the lane and the ego ran into it.
+            if restart:
                 yaw = float(wrap_angle(d.yaw))
             else:
                 yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
