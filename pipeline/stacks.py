@@ -288,9 +288,10 @@ def ground_truth_crossing_modes(obstacles, obs: Observation, config: StackConfig
     from pipeline.full_stack import crossing_worst_case_modes  # full_stack imports this module
     from pipeline.tracker import Track
 
+    in_range = {o.obstacle_id for o in obstacles}
     tracks = [Track(track_id=v.vehicle_id, state=np.array([v.x, v.y, v.vx, v.vy], dtype=float), covariance=np.zeros((4, 4)),
                     yaw=v.heading, length=v.length, width=v.width, score=1.0, hits=1, misses=0, age=0, confirmed=True)
-              for v in obs.others]
+              for v in obs.others if v.vehicle_id in in_range]
     pc, run = config.perception, config.run
     steps = int(round(run.forecast_horizon_s / obs.dt_s))
     return crossing_worst_case_modes(obstacles, tracks, obs.road, obs.ego, steps, obs.dt_s, pc.crossing_speed_fraction,
