@@ -22,6 +22,7 @@ projected box covers (slab test against the oriented box, nearest hit per pixel)
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -90,7 +91,12 @@ class CameraRigConfig:
     distance) are not drawn and haze reaches its maximum there; vehicle_height_m /
     static_object_height_m: box heights (highway-env has none); raster_resolution_m: ground raster
     cell size; raster_margin_m: off-road border kept around the lanes; max_raster_cells: a raster
-    bigger than this is built at a coarser resolution; fog: blend distant pixels toward haze.
+    bigger than this is built at a coarser resolution; fog: blend distant pixels toward haze;
+    supersample: rays per pixel along each axis (s x s, averaged). A real sensor integrates the
+    light over each pixel's area, so an edge that covers part of a pixel gives it a mixed colour
+    and its position is readable to a fraction of a pixel; one ray through the pixel centre
+    (supersample = 1) snaps every edge to whole pixels -- at 64 x 128 px one row at a car's
+    ground contact spans 2.6 m of range at 20 m.
     """
 
     width_px: int = 128
@@ -106,6 +112,7 @@ class CameraRigConfig:
     raster_margin_m: float = 20.0
     max_raster_cells: int = 60_000_000
     fog: bool = True
+    supersample: int = 1
 
     def __post_init__(self) -> None:
         checks = {
@@ -120,6 +127,7 @@ class CameraRigConfig:
             "raster_resolution_m": self.raster_resolution_m > 0.0,
             "raster_margin_m": self.raster_margin_m >= 0.0,
             "max_raster_cells": isinstance(self.max_raster_cells, int) and self.max_raster_cells > 0,
+            "supersample": isinstance(self.supersample, int) and 1 <= self.supersample <= 8,
         }
         for key, ok in checks.items():
             if not ok:
@@ -556,6 +564,16 @@ class CameraRig:
         self.centre_ego = np.array([cfg.mount_forward_m, 0.0, cfg.mount_height_m])
         n, h, w = NUM_CAMERAS, cfg.height_px, cfg.width_px
         self._shape = (n, h, w)
+        self._raster: RoadRaster | None = None
+        self._network_ref: object | None = None
+        # Supersampling renders the same views s times finer and averages each s x s block: the
+        # fine rig's pixel (u', v') is this rig's (u' / s, v' / s), so its calibration and this
+        # one's describe the same rays.
+        self._fine: CameraRig | None = None
+        if cfg.supersample > 1:
+            s = cfg.supersample
+            self._fine = CameraRig(dataclasses.replace(cfg, width_px=w * s, height_px=h * s, supersample=1))
+            return
 
         cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
         pix = np.stack([cols, rows], axis=-1)  # (H, W, 2)
@@ -590,13 +608,13 @@ class CameraRig:
         self._lut_base[ground] = fog_level * n_codes
         self._ground_lut_base = self._lut_base[ground].copy()
 
-        self._raster: RoadRaster | None = None
-        self._network_ref: object | None = None
-
     # ---- per-episode -------------------------------------------------------------------------
 
     def prepare(self, road_network: object) -> RoadRaster:
         """Build (or reuse, for the same network object) the road raster. Returns it."""
+        if self._fine is not None:
+            self._raster = self._fine.prepare(road_network)
+            return self._raster
         if self._raster is None or self._network_ref is not road_network:
             cfg = self.config
             self._raster = build_road_raster(
@@ -628,6 +646,9 @@ class CameraRig:
         (any with the ego's vehicle_id is skipped); static_objects: boxes of
         static_object_height_m; time_s [s] becomes the frame timestamp.
         """
+        if self._fine is not None:
+            return self._downsample(self._fine.render(ego, others, static_objects, time_s,
+                                                      with_instance_ids=with_instance_ids))
         raster = self.raster
         n, h, w = self._shape
         # Ground: precomputed ego-frame ground points -> world -> raster code -> colour row.
@@ -669,6 +690,23 @@ class CameraRig:
         return BevImage(image=_PALETTE[cls, 0].astype(np.uint8), x_range_m=x_range_m, y_range_m=y_range_m)
 
     # ---- internals ---------------------------------------------------------------------------
+
+    def _downsample(self, fine: SensorFrame) -> SensorFrame:
+        """This rig's frame from the fine rig's: each pixel the mean of its s x s samples; its
+        instance id the one of the sample at (s // 2, s // 2) (the centre for odd s)."""
+        n, h, w = self._shape
+        s = self.config.supersample
+        blocks = fine.images.reshape(n, h, s, w, s, 3)
+        total = np.zeros((n, h, w, 3), dtype=np.uint16)  # 8 x 8 x 255 fits; summing slices beats a float mean 6x
+        for i in range(s):
+            for j in range(s):
+                total += blocks[:, :, i, :, j]
+        images = ((total + (s * s) // 2) // (s * s)).astype(np.uint8)
+        ids = None
+        if fine.instance_ids is not None:
+            ids = np.ascontiguousarray(fine.instance_ids.reshape(n, h, s, w, s)[:, :, s // 2, :, s // 2])
+        return SensorFrame(images=images, intrinsics=self.intrinsics, extrinsics=self.extrinsics,
+                           timestamp_s=fine.timestamp_s, camera_names=fine.camera_names, instance_ids=ids)
 
     def _fog(self, dist_m: np.ndarray) -> np.ndarray:
         """Haze weight in [0, 0.85] rising linearly from half the max range to the max range."""

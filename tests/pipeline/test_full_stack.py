@@ -239,6 +239,11 @@ def test_a_rig_other_than_the_checkpoints_is_a_clear_error():
     check_camera(dict(trained, raster_resolution_m=0.5), trained, "model.pt", "here")  # renderer internals
     with pytest.raises(CheckpointError, match=r"hfov_deg = 70.0 in here but 64.0 in training; pitch_deg = 0.0 in here but 12.0"):
         check_camera(trained, dataclasses.asdict(CameraRigConfig(pitch_deg=0.0, hfov_deg=70.0)), "model.pt", "here")
+    # Supersampling changes what a pixel holds; data recorded before it existed had one ray per pixel.
+    before = {k: v for k, v in trained.items() if k != "supersample"}
+    check_camera(before, trained, "model.pt", "here")
+    with pytest.raises(CheckpointError, match=r"supersample = 3 in here but 1 in training"):
+        check_camera(before, dataclasses.asdict(CameraRigConfig(supersample=3)), "model.pt", "here")
     config = load_stack_config(None, ())
     if not full_stack_available(config):
         pytest.skip("no shipped perception checkpoint")

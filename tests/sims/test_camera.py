@@ -301,3 +301,30 @@ def test_default_rig_is_pitched_so_a_car_alongside_shows_its_wheels(network: Roa
         lowest[name] = int(rows.max())
     assert lowest["level"] == cfg.height_px - 1  # cut off by the image's bottom edge
     assert lowest["pitched"] < cfg.height_px - 1  # its contact with the road is inside the image
+
+
+def test_supersampling_averages_a_finer_render_of_the_same_rays(network):
+    """supersample = s renders the same views s times finer and averages each s x s block, so the
+    calibration is the one-ray rig's and an edge that covers part of a pixel gives it a mixed colour."""
+    ego = vehicle(0, 100.0, 4.0)
+    others = (place(ego, 1, 14.3, 3.6, 0.1), place(ego, 2, -9.0, -3.2))
+    plain = CameraRig(CameraRigConfig())
+    smooth = CameraRig(CameraRigConfig(supersample=3))
+    fine = CameraRig(CameraRigConfig(width_px=384, height_px=192))
+    for r in (plain, smooth, fine):
+        r.prepare(network)
+    np.testing.assert_allclose(smooth.intrinsics, plain.intrinsics)
+    np.testing.assert_allclose(smooth.extrinsics, plain.extrinsics)
+    frame = smooth.render(ego, others, with_instance_ids=True)
+    ref = fine.render(ego, others, with_instance_ids=True)
+    expected = np.rint(ref.images.reshape(6, 64, 3, 128, 3, 3).astype(float).mean(axis=(2, 4)) + 1e-9)
+    assert frame.images.shape == (6, 64, 128, 3) and frame.images.dtype == np.uint8
+    assert np.abs(frame.images.astype(int) - expected).max() <= 1  # integer rounding of the mean
+    # The centre sample of an odd s is the one-ray rig's ray: the same instance ids.
+    np.testing.assert_array_equal(frame.instance_ids, plain.render(ego, others, with_instance_ids=True).instance_ids)
+    # Edge pixels of the car take colours between the car's and the road's that one ray never gives.
+    single = plain.render(ego, others).images
+    colours = lambda img: {tuple(c) for c in img.reshape(-1, 3)}  # noqa: E731
+    assert len(colours(frame.images)) > 2 * len(colours(single))
+    with pytest.raises(ValueError, match="supersample"):
+        CameraRigConfig(supersample=0)
