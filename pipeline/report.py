@@ -135,13 +135,15 @@ def _camera_mosaic(rig, trace, i: int) -> np.ndarray:
     return np.concatenate([top, bottom], axis=0)
 
 
-def episode_gif(out_dir: Path, episode: dict, every: int = 2, max_frames: int = 150) -> Path | None:
-    """Animated episode: the six camera views (re-rendered from the recorded world) above a
-    bird's-eye view following the ego with lanes, true boxes (blue), the boxes the planner saw
-    (red outlines: tracks for the full stack) and the 3 s plan (red line)."""
+def episode_gif(out_dir: Path, episode: dict, every: int = 2, max_frames: int = 150,
+                camera: dict | None = None) -> Path | None:
+    """Animated episode: the six camera views (re-rendered from the recorded world with the run's
+    rig `camera`, a CameraRigConfig as a dict; the default rig without it) above a bird's-eye view
+    following the ego with lanes, true boxes (blue), the boxes the planner saw (red outlines:
+    tracks for the full stack) and the 3 s plan (red line)."""
     import imageio.v2 as imageio
 
-    from sims.camera import CameraRig
+    from sims.camera import CameraRig, CameraRigConfig
 
     trace = load_trace(out_dir, episode)
     if trace is None or len(trace["ego"]) == 0:
@@ -150,7 +152,7 @@ def episode_gif(out_dir: Path, episode: dict, every: int = 2, max_frames: int = 
     try:
         network = ep.env.unwrapped.road.network
         lanes = lane_polylines(network)
-        rig = CameraRig()
+        rig = CameraRig(CameraRigConfig(**camera) if camera else None)
         rig.prepare(network)
         ego, others, plans, commands = trace["ego"], trace["others"], trace["plans"], trace["commands"]
         perceived = trace.get("perceived", np.zeros((len(ego), 0, 5)))
@@ -252,7 +254,7 @@ def write_report(out_dir: Path, summary: dict, episodes: list[dict]) -> Path:
     gif = None
     if episodes:
         chosen = sorted(episodes, key=lambda e: (summary["scenarios"].index(e["scenario"]) if e["scenario"] in summary["scenarios"] else 99, e["seed"]))[0]
-        gif = episode_gif(out_dir, chosen)
+        gif = episode_gif(out_dir, chosen, camera=(summary.get("config") or {}).get("camera"))
     rows = []
     for name, m in metrics_table_rows(summary):
         fcp = m.get("fcp_diamond") or {}
