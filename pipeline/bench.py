@@ -102,9 +102,14 @@ def run_bench(out: Path, quick: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"machine": {"platform": platform.platform(), "processor": platform.processor()}, "versions": package_versions()}
     from benchmarks.camera_bench import run_camera_bench
+    from sims.camera import CameraRigConfig
 
     cam = run_camera_bench(n_frames=50 if quick else 200)
     result["camera"] = {"render_median_ms": cam["render_median_ms"], "render_p95_ms": cam["render_p95_ms"]}
+    # Anti-aliasing (camera.supersample = 3: 9 rays per pixel) is the simulator's cost, not the stack's.
+    cam3 = run_camera_bench(n_frames=50 if quick else 200, config=CameraRigConfig(supersample=3))
+    result["camera"] |= {"supersample3_render_median_ms": cam3["render_median_ms"],
+                         "supersample3_render_p95_ms": cam3["render_p95_ms"]}
     from benchmarks.tracker_bench import run_smoothing_bench, run_tracker_bench
 
     result["tracker"] = run_tracker_bench(frames=100 if quick else 300)
