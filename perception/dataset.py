@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import Dataset
 
 # One format, one error type and one checked chunk reader: the recorder's.
+from sims.camera import normalised_rig
 from sims.recorder import FRAME_ARRAYS, DatasetError, load_chunk_file
 from sims.recorder import read_manifest as read_recorded_manifest
 
@@ -175,7 +176,7 @@ def open_dataset(data_dir: str | Path, num_frames: int, *, val_fraction: float, 
             raise DatasetError(f"{extra}: is the main dataset or listed twice (its episodes would count twice, or held-out ones leak into training)")
         seen.add(Path(extra).resolve())
         extra_manifest, extra_episodes = read_manifest(extra)
-        if extra_manifest.get("camera") != manifest.get("camera"):
+        if normalised_rig(extra_manifest.get("camera") or {}) != normalised_rig(manifest.get("camera") or {}):
             raise DatasetError(f"{extra}: recorded with another camera rig than {data_dir} (manifest 'camera' differs)")
         leaks = sorted(e.name for e in extra_episodes if (e.scenario, e.seed) in held_out)
         if leaks:

@@ -30,6 +30,7 @@ from perception.heads import (NUM_LEVELS, DecoderLayer, DenseAuxHead, MotionHead
                               encode_boxes, focal_loss, hungarian_match, relative_transforms)
 from perception.partition import (LocalAggregation, PartitionGeometry, cached_on_parameters, extract_units, partition_geometry,
                                   scatter_tokens, scatter_units, to_ring, unit_row_tokens)
+from sims.camera import normalised_rig
 
 CHECKPOINT_VERSION = 1
 
@@ -586,21 +587,18 @@ def save_checkpoint(path: str | Path, model: FlowADModel, *, extra: dict[str, An
 # raster sizes): a model fed views of another rig gets images it has never seen, and its boxes
 # are wrong without any error.
 RIG_VIEW_KEYS = ("width_px", "height_px", "hfov_deg", "mount_height_m", "mount_forward_m", "pitch_deg", "supersample")
-# View settings added after checkpoints and datasets had been recorded without them: a missing one
-# is its value from before it existed (one ray per pixel), not unknown.
-_RIG_VIEW_DEFAULTS = {"supersample": 1}
 
 
 def check_camera(trained: dict | None, camera: dict, checkpoint: str | Path, source: str) -> None:
     """Raise CheckpointError naming every view setting where `camera` (the rig of `source`: a
     stack's [camera], a dataset's manifest) differs from `trained`, the rig of the checkpoint's
-    training data. Settings missing on either side (except those in _RIG_VIEW_DEFAULTS), and
+    training data. Settings missing on either side (except those an old record predates:
+    sims.camera.normalised_rig), and
     checkpoints trained before the rig was recorded (trained None), are not checked."""
     if trained is None:
         return
     diffs = []
-    trained = {**_RIG_VIEW_DEFAULTS, **trained}
-    camera = {**_RIG_VIEW_DEFAULTS, **camera}
+    trained, camera = normalised_rig(trained), normalised_rig(camera)
     for k in RIG_VIEW_KEYS:
         if k not in trained or k not in camera:
             continue

@@ -139,6 +139,18 @@ class CameraRigConfig:
         return (self.width_px / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
 
 
+# Rig settings added after datasets and checkpoints had been recorded without them: a record that
+# lacks one was made with its value from before it existed (one ray per pixel), not an unknown one.
+RIG_DEFAULTS_OF_OLD_RECORDS = {"supersample": 1}
+
+
+def normalised_rig(camera: dict) -> dict:
+    """A recorded rig (CameraRigConfig as a dict: a dataset manifest's or a checkpoint's
+    "camera") with the settings it predates filled in, so that old and new records of the same
+    rig compare equal."""
+    return {**RIG_DEFAULTS_OF_OLD_RECORDS, **camera}
+
+
 @dataclass(frozen=True)
 class SensorFrame:
     """One frame of the six-camera ring.

@@ -45,11 +45,13 @@ def test_manifest_and_checkpoint_load(name):
     # Trained on the rig the stacks render by default (they refuse another one).
     from pipeline.evaluate import load_stack_config
     from perception.model import RIG_VIEW_KEYS
+    from sims.camera import normalised_rig
 
     _, extra = load_checkpoint(path)
     camera = load_stack_config(None, ()).camera
     assert extra["camera"] == man["camera"]
-    assert {k: extra["camera"][k] for k in RIG_VIEW_KEYS} == {k: getattr(camera, k) for k in RIG_VIEW_KEYS}
+    trained = normalised_rig(extra["camera"])  # recorded before supersampling existed: one ray per pixel
+    assert {k: trained[k] for k in RIG_VIEW_KEYS} == {k: getattr(camera, k) for k in RIG_VIEW_KEYS}
 
 
 @pytest.mark.parametrize("name", SHIPPED)

@@ -79,6 +79,17 @@ def test_extra_data_is_training_only(synthetic_dir, tmp_path):
     other_rig = write_synthetic_dataset(tmp_path / "rig", episodes=1, frames=4, chunk_frames=2, height=32, width=64)
     with pytest.raises(DatasetError, match="camera rig"):
         open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(other_rig,))
+    # A manifest written before supersampling existed is the same rig as one that records s = 1,
+    # and another rig than one that records s = 3.
+    manifest_path = extra / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    for supersample, same in ((1, True), (3, False)):
+        manifest_path.write_text(json.dumps(dict(manifest, camera=dict(manifest["camera"], supersample=supersample))))
+        if same:
+            open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(extra,))
+        else:
+            with pytest.raises(DatasetError, match="camera rig"):
+                open_dataset(synthetic_dir, 3, val_fraction=0.5, seed=0, extra_dirs=(extra,))
 
 
 def test_dataset_errors_name_the_file(synthetic_dir, tmp_path):

@@ -251,6 +251,9 @@ def test_a_rig_other_than_the_checkpoints_is_a_clear_error():
 
     with pytest.raises(ValueError, match=r"pitch_deg = 0.0 in the stack's \[camera\] but 12.0 in training"):
         build_stack("full", load_stack_config(None, ("camera.pitch_deg=0",)))
+    # The shipped checkpoint records no supersample: it was trained on one ray per pixel.
+    with pytest.raises(ValueError, match=r"supersample = 3 in the stack's \[camera\] but 1 in training"):
+        build_stack("full", load_stack_config(None, ("camera.supersample=3",)))
 
 
 def _crossing_map():

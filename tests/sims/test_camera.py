@@ -328,3 +328,23 @@ def test_supersampling_averages_a_finer_render_of_the_same_rays(network):
     assert len(colours(frame.images)) > 2 * len(colours(single))
     with pytest.raises(ValueError, match="supersample"):
         CameraRigConfig(supersample=0)
+
+
+@pytest.mark.parametrize("supersample", [2, 3])
+def test_supersampling_keeps_every_other_view_setting(network, supersample):
+    """The finer rig is this rig with more pixels, not the default rig: pitch, field of view,
+    mount and fog carry over; for even s the instance ids are the fine sample at (s // 2, s // 2)."""
+    ego = vehicle(0, 100.0, 4.0)
+    others = (place(ego, 1, 9.0, 3.4, -0.2), place(ego, 2, 20.0, -3.0))
+    view = dict(pitch_deg=0.0, hfov_deg=70.0, mount_forward_m=1.0, mount_height_m=1.7, fog=False)
+    s = supersample
+    smooth = CameraRig(CameraRigConfig(width_px=64, height_px=32, supersample=s, **view))
+    fine = CameraRig(CameraRigConfig(width_px=64 * s, height_px=32 * s, **view))
+    for r in (smooth, fine):
+        r.prepare(network)
+    frame = smooth.render(ego, others, with_instance_ids=True)
+    ref = fine.render(ego, others, with_instance_ids=True)
+    expected = ref.images.reshape(6, 32, s, 64, s, 3).astype(float).mean(axis=(2, 4))
+    assert np.abs(frame.images.astype(float) - expected).max() <= 0.5 + 1e-9
+    np.testing.assert_array_equal(frame.instance_ids, ref.instance_ids.reshape(6, 32, s, 64, s)[:, :, s // 2, :, s // 2])
+    assert (frame.instance_ids == 1).any() and (frame.instance_ids == 2).any()
