@@ -709,7 +709,7 @@ class CameraRig:
         n, h, w = self._shape
         s = self.config.supersample
         blocks = fine.images.reshape(n, h, s, w, s, 3)
-        total = np.zeros((n, h, w, 3), dtype=np.uint16)  # 8 x 8 x 255 fits; summing slices beats a float mean 6x
+        total = np.zeros((n, h, w, 3), dtype=np.uint16)  # 8 x 8 x 255 fits; no float copy of the fine image
         for i in range(s):
             for j in range(s):
                 total += blocks[:, :, i, :, j]

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.camera import CameraRig, CameraRigConfig, SensorFrame, boxes_in_ego_frame, world_to_ego
+from sims.camera import CameraRig, CameraRigConfig, SensorFrame, boxes_in_ego_frame, normalised_rig, world_to_ego
 from sims.types import AgentOutput, CommandKind, Observation, WorldState
 
 FORMAT_VERSION = 1
@@ -149,6 +149,13 @@ class DatasetWriter:
         self.manifest_path = self.root / "manifest.json"
         if self.manifest_path.exists():
             self.manifest = read_manifest(self.root)
+            # Resuming with another rig would mix two kinds of images in one dataset.
+            recorded, wanted = normalised_rig(self.manifest.get("camera") or {}), asdict(camera)
+            diffs = [f"{k} = {v!r} now but {recorded.get(k, '<missing>')!r} in the dataset"
+                     for k, v in wanted.items() if recorded.get(k) != v]
+            if diffs:
+                raise DatasetError(f"{self.manifest_path}: recorded with another camera rig ({'; '.join(diffs)}); "
+                                   "resume with the rig it was recorded with, or write to another --out")
         else:
             self.manifest = {"version": FORMAT_VERSION, "camera": asdict(camera), "episodes": [], **meta}
         # Leftovers of an interrupted episode are not in the manifest: remove them.

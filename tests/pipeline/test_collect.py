@@ -57,6 +57,15 @@ def test_interrupted_collect_resumes(tmp_path):
     m2 = _collect(out, episodes=2)
     assert [e["name"] for e in m2["episodes"]] == names
     assert json.loads((out / "manifest.json").read_text())["episodes"] == m2["episodes"]
+    # Resuming with another rig would mix two kinds of images: refused before anything is recorded.
+    with pytest.raises(DatasetError, match=r"another camera rig \(supersample = 3 now but 1 in the dataset\)"):
+        run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=12, overrides=("camera.supersample=3",)), progress=False)
+    assert [e["name"] for e in read_manifest(out)["episodes"]] == names
+    # A manifest written before supersampling existed resumes as one ray per pixel.
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["camera"]["supersample"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert [e["name"] for e in _collect(out, episodes=2)["episodes"]] == names
 
 
 def test_expert_choice_route_ahead_and_bad_expert(tmp_path):
