@@ -16,7 +16,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.report import _draw_road, _road_for  # noqa: E402
-from pipeline.results import LATENCY_STAGES, ResultsError, load_trace, trace_latency, write_json  # noqa: E402
+from pipeline.results import (  # noqa: E402
+    LATENCY_STAGES,
+    ResultsError,
+    describe_differences,
+    load_trace,
+    normalised_run_config,
+    trace_latency,
+    write_json,
+)
 
 # (metric, per-episode value, "higher is better")
 EPISODE_VALUES = {
@@ -99,9 +107,14 @@ def load_result_group(parts) -> tuple[dict, list[dict], list[Path]]:
     stacks = {summary["stack"] for summary, _ in loaded}
     if len(stacks) > 1:
         raise ResultsError(f"compare: {name} pools different stacks ({', '.join(sorted(stacks))})")
-    configs = [summary.get("config") for summary, _ in loaded]
-    if any(c != configs[0] for c in configs[1:]):
-        raise ResultsError(f"compare: {name} pools folders run with different configs (pool seed chunks of one command only)")
+    # A folder written before a config key existed counts as that key's old value.
+    configs = [normalised_run_config(summary.get("config")) for summary, _ in loaded]
+    for part, config in zip(parts[1:], configs[1:]):
+        if config != configs[0]:
+            shown = describe_differences(configs[0], config) if isinstance(config, dict) and isinstance(configs[0], dict) else "config missing"
+            raise ResultsError(
+                f"compare: {name} pools folders run with different configs ({parts[0]} -> {part}: {shown}; pool seed chunks of one command only)"
+            )
     episodes, where, seen, scenarios = [], [], {}, []
     for folder, (summary, eps) in zip(parts, loaded):
         for sc in summary["scenarios"]:

@@ -15,7 +15,16 @@ from pathlib import Path
 from tqdm import tqdm
 
 from pipeline.config import ConfigError, apply_overrides, from_dict, located_error, read_toml, to_dict
-from pipeline.results import EpisodeLog, episode_key, episode_summary, episode_trace, summarize, write_json
+from pipeline.results import (
+    EpisodeLog,
+    describe_differences,
+    episode_key,
+    episode_summary,
+    episode_trace,
+    normalised_run_config,
+    summarize,
+    write_json,
+)
 from pipeline.stacks import StackConfig, build_stack, validate_stack_name
 from sims.runner import run_episode
 from sims.scenarios import FREQUENCY_HZ, get_scenario
@@ -126,19 +135,11 @@ def run_identity(req: EvaluateRequest, config: StackConfig) -> dict:
     return {"stack": req.stack, "max_steps": req.max_steps, "config": json.loads(json.dumps(to_dict(config)))}
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def check_resumable(out: Path, identity: dict) -> None:
     """A rerun into a folder skips the episodes already there, so they must come from the same
-    run: refuse a folder whose run.json names another stack, config or step cap."""
+    run: refuse a folder whose run.json names another stack, config or step cap. A run.json
+    written before a config key existed counts as that key's old value
+    (`pipeline.results.normalised_run_config`)."""
     path = out / RUN_FILE
     if not path.exists():
         return
@@ -146,12 +147,12 @@ def check_resumable(out: Path, identity: dict) -> None:
         before = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: unreadable ({exc}); move the folder away to start over") from None
+    if not isinstance(before, dict):
+        raise ValueError(f"{path}: not a run record (expected a JSON object); move the folder away to start over")
+    before = {**before, "config": normalised_run_config(before.get("config"))}
     if before != identity:
-        old, new = _flat(before), _flat(identity)
-        keys = sorted(k for k in old.keys() | new.keys() if old.get(k, "<missing>") != new.get(k, "<missing>"))
-        shown = ", ".join(f"{k} ({old.get(k, '<missing>')!r} -> {new.get(k, '<missing>')!r})" for k in keys[:3])
-        more = f" and {len(keys) - 3} more" if len(keys) > 3 else ""
-        raise ValueError(f"--out {out} holds episodes of another run: {shown}{more}; use another --out, or the same settings to resume")
+        shown = describe_differences(before, identity)
+        raise ValueError(f"--out {out} holds episodes of another run: {shown}; use another --out, or the same settings to resume")
 
 
 def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: int | None):

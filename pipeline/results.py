@@ -25,6 +25,38 @@ class ResultsError(ValueError):
     pass
 
 
+def normalised_run_config(config: dict | None) -> dict | None:
+    """A saved stack config (a run.json's or summary.json's "config") with the settings it
+    predates filled in as the values its run had, so that a folder written before a key existed
+    compares equal to a new run of the same settings. Only keys whose absence has one meaning
+    belong here (`sims.camera.RIG_DEFAULTS_OF_OLD_RECORDS`: before `supersample` every rig cast
+    one ray per pixel)."""
+    if not isinstance(config, dict) or not isinstance(config.get("camera"), dict):
+        return config
+    from sims.camera import normalised_rig
+
+    return {**config, "camera": normalised_rig(config["camera"])}
+
+
+def flat_keys(d: dict, prefix: str = "") -> dict:
+    """A nested dict as {"section.key": value}."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat_keys(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def describe_differences(old: dict, new: dict, limit: int = 3) -> str:
+    """The keys in which two nested dicts differ, as "key (old -> new)", the first `limit` shown."""
+    a, b = flat_keys(old), flat_keys(new)
+    keys = sorted(k for k in a.keys() | b.keys() if a.get(k, "<missing>") != b.get(k, "<missing>"))
+    shown = ", ".join(f"{k} ({a.get(k, '<missing>')!r} -> {b.get(k, '<missing>')!r})" for k in keys[:limit])
+    return shown + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
+
+
 def episode_key(scenario: str, seed: int, stack: str) -> str:
     return f"{stack}__{scenario}__{seed}"
 

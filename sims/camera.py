@@ -115,23 +115,24 @@ class CameraRigConfig:
     supersample: int = 1
 
     def __post_init__(self) -> None:
+        # Each key's test and the range it states when it fails.
         checks = {
-            "width_px": isinstance(self.width_px, int) and self.width_px >= 2,
-            "height_px": isinstance(self.height_px, int) and self.height_px >= 2,
-            "hfov_deg": 1.0 <= self.hfov_deg <= 170.0,
-            "mount_height_m": self.mount_height_m > 0.0,
-            "pitch_deg": -45.0 <= self.pitch_deg <= 45.0,
-            "max_range_m": self.max_range_m > 0.0,
-            "vehicle_height_m": self.vehicle_height_m > 0.0,
-            "static_object_height_m": self.static_object_height_m > 0.0,
-            "raster_resolution_m": self.raster_resolution_m > 0.0,
-            "raster_margin_m": self.raster_margin_m >= 0.0,
-            "max_raster_cells": isinstance(self.max_raster_cells, int) and self.max_raster_cells > 0,
-            "supersample": isinstance(self.supersample, int) and 1 <= self.supersample <= 8,
+            "width_px": (isinstance(self.width_px, int) and self.width_px >= 2, "an integer >= 2"),
+            "height_px": (isinstance(self.height_px, int) and self.height_px >= 2, "an integer >= 2"),
+            "hfov_deg": (1.0 <= self.hfov_deg <= 170.0, "1 to 170"),
+            "mount_height_m": (self.mount_height_m > 0.0, "> 0"),
+            "pitch_deg": (-45.0 <= self.pitch_deg <= 45.0, "-45 to 45"),
+            "max_range_m": (self.max_range_m > 0.0, "> 0"),
+            "vehicle_height_m": (self.vehicle_height_m > 0.0, "> 0"),
+            "static_object_height_m": (self.static_object_height_m > 0.0, "> 0"),
+            "raster_resolution_m": (self.raster_resolution_m > 0.0, "> 0"),
+            "raster_margin_m": (self.raster_margin_m >= 0.0, ">= 0"),
+            "max_raster_cells": (isinstance(self.max_raster_cells, int) and self.max_raster_cells > 0, "an integer > 0"),
+            "supersample": (isinstance(self.supersample, int) and 1 <= self.supersample <= 8, "an integer 1 to 8"),
         }
-        for key, ok in checks.items():
+        for key, (ok, allowed) in checks.items():
             if not ok:
-                raise ValueError(f"CameraRigConfig.{key} out of range: {getattr(self, key)!r}")
+                raise ValueError(f"CameraRigConfig.{key} out of range: {getattr(self, key)!r} (allowed: {allowed})")
 
     @property
     def focal_px(self) -> float:

@@ -55,17 +55,20 @@ class CorruptionConfig:
     timestamp_drift_frames: int = 0
 
     def __post_init__(self) -> None:
+        # Each key's test and the range it states when it fails.
         checks = {
-            "seed": isinstance(self.seed, int) and self.seed >= 0,
-            "noise_std": 0.0 <= self.noise_std <= 128.0,
-            "blur_sigma_px": 0.0 <= self.blur_sigma_px <= 10.0,
-            "calibration_error": 0.0 <= self.calibration_error < 1.0,
-            "timestamp_drift_frames": isinstance(self.timestamp_drift_frames, int)
-            and 0 <= self.timestamp_drift_frames <= 10,
+            "seed": (isinstance(self.seed, int) and self.seed >= 0, "an integer >= 0"),
+            "noise_std": (0.0 <= self.noise_std <= 128.0, "0 to 128"),
+            "blur_sigma_px": (0.0 <= self.blur_sigma_px <= 10.0, "0 to 10"),
+            "calibration_error": (0.0 <= self.calibration_error < 1.0, "0 to below 1"),
+            "timestamp_drift_frames": (
+                isinstance(self.timestamp_drift_frames, int) and 0 <= self.timestamp_drift_frames <= 10,
+                "an integer 0 to 10",
+            ),
         }
-        for key, ok in checks.items():
+        for key, (ok, allowed) in checks.items():
             if not ok:
-                raise ValueError(f"CorruptionConfig.{key} out of range: {getattr(self, key)!r}")
+                raise ValueError(f"CorruptionConfig.{key} out of range: {getattr(self, key)!r} (allowed: {allowed})")
 
     @property
     def enabled(self) -> bool:

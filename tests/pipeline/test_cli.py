@@ -95,6 +95,26 @@ def test_resume_into_another_runs_folder_names_the_difference(tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "holds episodes of another run: stack ('idm' -> 'mpc-gt')" in err[0], err
 
 
+def test_folder_written_before_a_config_key_existed_resumes(tmp_path, capsys):
+    """A run.json from before `camera.supersample` existed counts as one ray per pixel: the same
+    command resumes into it, and another value is refused naming the key."""
+    out = tmp_path / "a"
+    args = ["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
+            "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    run = json.loads((out / "run.json").read_text())
+    del run["config"]["camera"]["supersample"]
+    (out / "run.json").write_text(json.dumps(run))
+    kept = (out / "episodes.jsonl").read_text()
+    assert main(args) == 0
+    assert (out / "episodes.jsonl").read_text() == kept
+    (out / "run.json").write_text(json.dumps(run))
+    capsys.readouterr()
+    assert main(args + ["--set", "camera.supersample=2"]) == 2
+    err = capsys.readouterr().err
+    assert "camera.supersample (1 -> 2)" in err, err
+
+
 def test_console_script_exit_code(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "0", "--seed", "0", "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert proc.returncode != 0

@@ -113,8 +113,15 @@ def test_folders_joined_with_plus_are_pooled_into_one_column(two_folders, tmp_pa
     shutil.copytree(two_folders[0], twin)
     with pytest.raises(ResultsError, match="highway seed 0 is in both"):
         run_compare([(two_folders[0], twin)], tmp_path / "dup")
-    with pytest.raises(ResultsError, match="different configs"):
+    with pytest.raises(ResultsError, match=r"different configs .*idm\.cruise_speed_mps"):
         run_compare([(more, two_folders[1])], tmp_path / "configs")  # idm.cruise_speed_mps differs
+    # A folder written before `camera.supersample` existed pools with a new one (one ray per pixel).
+    older = tmp_path / "older"
+    shutil.copytree(two_folders[0], older)
+    summary = json.loads((older / "summary.json").read_text())
+    del summary["config"]["camera"]["supersample"]
+    (older / "summary.json").write_text(json.dumps(summary))
+    assert main(["compare", f"{more}+{older}", "--out", str(tmp_path / "old_and_new")]) == 0
     other = tmp_path / "other_stack"
     shutil.copytree(more, other)
     summary = json.loads((other / "summary.json").read_text())

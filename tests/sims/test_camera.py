@@ -326,7 +326,7 @@ def test_supersampling_averages_a_finer_render_of_the_same_rays(network):
     single = plain.render(ego, others).images
     colours = lambda img: {tuple(c) for c in img.reshape(-1, 3)}  # noqa: E731
     assert len(colours(frame.images)) > 2 * len(colours(single))
-    with pytest.raises(ValueError, match="supersample"):
+    with pytest.raises(ValueError, match=r"supersample out of range: 0 \(allowed: an integer 1 to 8\)"):
         CameraRigConfig(supersample=0)
 
 

@@ -127,7 +127,8 @@ def test_timestamp_drift_takes_frames_from_t_minus_2_to_t() -> None:
 
 
 def test_config_is_validated() -> None:
-    with pytest.raises(ValueError, match="calibration_error"):
+    # The message states the allowed range, not only the key.
+    with pytest.raises(ValueError, match=r"calibration_error out of range: 1.5 \(allowed: 0 to below 1\)"):
         CorruptionConfig(calibration_error=1.5)
     with pytest.raises(ValueError, match="timestamp_drift_frames"):
         CorruptionConfig(timestamp_drift_frames=-1)
