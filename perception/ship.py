@@ -160,13 +160,19 @@ def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *,
              f"{abl['max_range_m']:g} m. Row {name!r}, seed {seed}, of the ablation in {ablation_dir} "
              f"({abl['steps']} steps, {abl['threads']} torch thread(s) per training).")
     extra = f" --extra-data {','.join(abl['extra_data'])}" if abl.get("extra_data") else ""
+    # The run may have been trained beforehand with another thread count than the ablation
+    # command's (the ablation reuses it): the train command names the run's own.
+    summary_path = run_dir / "train_summary.json"
+    threads = json.loads(summary_path.read_text()).get("threads", abl["threads"]) if summary_path.is_file() else abl["threads"]
     manifest = ship(run_dir, dest, config_file=config_file,
                     train_command=f"egoflow train --data {abl['data_dir']}{extra} --config {config_file} --out runs/{name}_s{seed} "
-                                  f"--epochs 1000 --max-steps {abl['steps']} --seed {seed} --threads {abl['threads']}",
+                                  f"--epochs 1000 --max-steps {abl['steps']} --seed {seed} --threads {threads}",
                     eval_command=f"egoflow open-loop --checkpoint {Path(dest) / 'model.pt'} --data {abl['data_dir']} --out OUT "
                                  f"--seed {seed} --threads 1",
                     held_out=summarise(res), small_dir=small_dir, latency=latency,
                     notes=notes)
     manifest["commands"]["ablation"] = abl["command"]
+    # The dataset command records into the folder the ablation trained on.
+    manifest["commands"]["dataset"] = DATA_COMMAND.replace("--out data/percep", f"--out {abl['data_dir']}")
     (Path(dest) / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest

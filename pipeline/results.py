@@ -25,17 +25,29 @@ class ResultsError(ValueError):
     pass
 
 
+# Stack config keys added after result folders were already being written, each with the value
+# every run before it had (the behaviour the key's absence meant). Only such keys belong here:
+# a key whose default changed since is not one.
+RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False}}
+
+
 def normalised_run_config(config: dict | None) -> dict | None:
     """A saved stack config (a run.json's or summary.json's "config") with the settings it
     predates filled in as the values its run had, so that a folder written before a key existed
-    compares equal to a new run of the same settings. Only keys whose absence has one meaning
-    belong here (`sims.camera.RIG_DEFAULTS_OF_OLD_RECORDS`: before `supersample` every rig cast
+    compares equal to a new run of the same settings (`RUN_DEFAULTS_OF_OLD_RECORDS`, and the
+    camera rig's `sims.camera.RIG_DEFAULTS_OF_OLD_RECORDS`: before `supersample` every rig cast
     one ray per pixel)."""
-    if not isinstance(config, dict) or not isinstance(config.get("camera"), dict):
+    if not isinstance(config, dict):
         return config
     from sims.camera import normalised_rig
 
-    return {**config, "camera": normalised_rig(config["camera"])}
+    out = dict(config)
+    for section, defaults in RUN_DEFAULTS_OF_OLD_RECORDS.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {**defaults, **out[section]}
+    if isinstance(out.get("camera"), dict):
+        out["camera"] = normalised_rig(out["camera"])
+    return out
 
 
 def flat_keys(d: dict, prefix: str = "") -> dict:

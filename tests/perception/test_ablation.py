@@ -119,6 +119,12 @@ def test_ship_from_ablation_writes_a_loadable_checkpoint_with_the_ablation_numbe
     assert saved["metrics"]["latency"]["ratio"] == round(res["rows"]["full"]["latency_ratio"], 3)
     assert saved["commands"]["ablation"] == "egoflow ablation ..." and saved["seeds"]["train"] == 0
     assert f"--config {full_toml}" in saved["commands"]["train"] and "--epochs 1000" in saved["commands"]["train"]
+    assert saved["commands"]["dataset"].endswith(f"--out {synthetic_dir}")
+    # A run trained beforehand on another thread count: the train command names the run's own.
+    summary_path = tmp_path / "abl" / "runs" / "full_s0" / "train_summary.json"
+    summary_path.write_text(json.dumps({**json.loads(summary_path.read_text()), "threads": 2}))
+    man = ship_from_ablation(tmp_path / "abl", "full", tmp_path / "ckpt", small_dir=synthetic_dir, config_file=full_toml)
+    assert man["commands"]["train"].endswith("--threads 2") and saved["commands"]["train"].endswith("--threads 1")
     model, _ = load_checkpoint(tmp_path / "ckpt" / "model.pt")
     assert model.config == small_config
     with pytest.raises(ShipError, match="no row 'typo'"):

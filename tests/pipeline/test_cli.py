@@ -96,14 +96,16 @@ def test_resume_into_another_runs_folder_names_the_difference(tmp_path, capsys):
 
 
 def test_folder_written_before_a_config_key_existed_resumes(tmp_path, capsys):
-    """A run.json from before `camera.supersample` existed counts as one ray per pixel: the same
-    command resumes into it, and another value is refused naming the key."""
+    """A run.json from before `camera.supersample` and `run.ground_truth_crossing_modes` existed
+    counts as one ray per pixel and no ground-truth modes: the same command resumes into it, and
+    another value is refused naming the key."""
     out = tmp_path / "a"
     args = ["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
             "--no-progress", "--out", str(out)]
     assert main(args) == 0
     run = json.loads((out / "run.json").read_text())
     del run["config"]["camera"]["supersample"]
+    del run["config"]["run"]["ground_truth_crossing_modes"]
     (out / "run.json").write_text(json.dumps(run))
     kept = (out / "episodes.jsonl").read_text()
     assert main(args) == 0
