@@ -156,6 +156,12 @@ class DatasetWriter:
             if diffs:
                 raise DatasetError(f"{self.manifest_path}: recorded with another camera rig ({'; '.join(diffs)}); "
                                    "resume with the rig it was recorded with, or write to another --out")
+            # Another driver would mix two experts' behaviour under one manifest "expert" (which
+            # train-planner reads to decide whether the actions are imitation targets).
+            recorded_expert = self.manifest.get("expert")
+            if recorded_expert is not None and meta.get("expert") not in (None, recorded_expert):
+                raise DatasetError(f"{self.manifest_path}: recorded with expert {recorded_expert!r}, not {meta['expert']!r}; "
+                                   f"resume with --expert {recorded_expert}, or write to another --out")
         else:
             self.manifest = {"version": FORMAT_VERSION, "camera": asdict(camera), "episodes": [], **meta}
         # Leftovers of an interrupted episode are not in the manifest: remove them.

@@ -61,6 +61,10 @@ def test_interrupted_collect_resumes(tmp_path):
     with pytest.raises(DatasetError, match=r"another camera rig \(supersample = 3 now but 1 in the dataset\)"):
         run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=12, overrides=("camera.supersample=3",)), progress=False)
     assert [e["name"] for e in read_manifest(out)["episodes"]] == names
+    # So is resuming with another driver: one dataset, one expert.
+    with pytest.raises(DatasetError, match=r"recorded with expert 'mpc-gt', not 'idm'; resume with --expert mpc-gt"):
+        run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=12, expert="idm"), progress=False)
+    assert [e["name"] for e in read_manifest(out)["episodes"]] == names
     # A manifest written before supersampling existed resumes as one ray per pixel.
     manifest = json.loads((out / "manifest.json").read_text())
     del manifest["camera"]["supersample"]
