@@ -22,7 +22,14 @@ from perception.evaluate import evaluate
 from perception.model import FlowADModel, count_parameters, load_checkpoint, save_checkpoint
 
 DATA_SCENARIOS = "highway,highway-dense,merge,roundabout,intersection-left,intersection-straight,intersection-right,exit"
-DATA_COMMAND = f"egoflow collect --scenario {DATA_SCENARIOS} --episodes 12 --seed 200 --expert mpc-gt --workers 2 --out data/percep"
+
+
+def data_command(out: str | Path = "data/percep") -> str:
+    """The `egoflow collect` command that records the perception dataset into `out`."""
+    return f"egoflow collect --scenario {DATA_SCENARIOS} --episodes 12 --seed 200 --expert mpc-gt --workers 2 --out {out}"
+
+
+DATA_COMMAND = data_command()
 DATA_SEED = 200
 # highway_seed00203 is a held-out episode of data/percep under train.split_seed = 0.
 SMALL_SET = {"scenarios": ["highway"], "episodes": 1, "seed": 203, "max_steps": 40, "expert": "idm"}
@@ -77,7 +84,7 @@ def small_set_metrics(model: FlowADModel, small_dir: str | Path) -> dict[str, An
 
 def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_command: str, eval_command: str,
          held_out: dict[str, Any], small_dir: str | Path, latency: dict[str, Any] | None = None,
-         notes: str = "") -> dict[str, Any]:
+         notes: str = "", dataset_command: str = DATA_COMMAND) -> dict[str, Any]:
     """Copy run_dir/model.pt (weights only) to dest/model.pt and write dest/manifest.json."""
     run_dir, dest = Path(run_dir), Path(dest)
     model, extra = load_checkpoint(run_dir / "model.pt")
@@ -99,7 +106,7 @@ def ship(run_dir: str | Path, dest: str | Path, *, config_file: str, train_comma
         "model_file": "model.pt",
         "size_bytes": (dest / "model.pt").stat().st_size,
         "parameters": count_parameters(model),
-        "commands": {"dataset": DATA_COMMAND, "train": train_command, "evaluate": eval_command,
+        "commands": {"dataset": dataset_command, "train": train_command, "evaluate": eval_command,
                      "small_set": SMALL_SET_CODE},
         "seeds": {"train": extra.get("seed"), "split": cfg.train.split_seed, "dataset": DATA_SEED,
                   "small_set": SMALL_SET["seed"]},
@@ -155,24 +162,22 @@ def ship_from_ablation(ablation_dir: str | Path, name: str, dest: str | Path, *,
     if small_dir is None:
         small_dir = make_small_heldout(ablation_dir / "small_heldout") \
             if not (ablation_dir / "small_heldout" / "manifest.json").is_file() else ablation_dir / "small_heldout"
+    # The run may have been trained beforehand with another thread count than the ablation
+    # command's (the ablation reuses it): the manifest names the run's own.
+    summary_path = run_dir / "train_summary.json"
+    threads = json.loads(summary_path.read_text()).get("threads", abl["threads"]) if summary_path.is_file() else abl["threads"]
     notes = (f"held-out = the episodes of {abl['data_dir']} not trained on (train.split_seed; "
              f"metrics.held_out.per_scenario.highway is the issue's 'held-out highway episodes'); objects within "
              f"{abl['max_range_m']:g} m. Row {name!r}, seed {seed}, of the ablation in {ablation_dir} "
-             f"({abl['steps']} steps, {abl['threads']} torch thread(s) per training).")
+             f"({abl['steps']} steps, {threads} torch thread(s) in this run's training).")
     extra = f" --extra-data {','.join(abl['extra_data'])}" if abl.get("extra_data") else ""
-    # The run may have been trained beforehand with another thread count than the ablation
-    # command's (the ablation reuses it): the train command names the run's own.
-    summary_path = run_dir / "train_summary.json"
-    threads = json.loads(summary_path.read_text()).get("threads", abl["threads"]) if summary_path.is_file() else abl["threads"]
     manifest = ship(run_dir, dest, config_file=config_file,
                     train_command=f"egoflow train --data {abl['data_dir']}{extra} --config {config_file} --out runs/{name}_s{seed} "
                                   f"--epochs 1000 --max-steps {abl['steps']} --seed {seed} --threads {threads}",
                     eval_command=f"egoflow open-loop --checkpoint {Path(dest) / 'model.pt'} --data {abl['data_dir']} --out OUT "
                                  f"--seed {seed} --threads 1",
                     held_out=summarise(res), small_dir=small_dir, latency=latency,
-                    notes=notes)
+                    notes=notes, dataset_command=data_command(abl["data_dir"]))
     manifest["commands"]["ablation"] = abl["command"]
-    # The dataset command records into the folder the ablation trained on.
-    manifest["commands"]["dataset"] = DATA_COMMAND.replace("--out data/percep", f"--out {abl['data_dir']}")
     (Path(dest) / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sims.camera import RIG_DEFAULTS_OF_OLD_RECORDS
 from sims.metrics import EPISODE_METRICS, aggregate, command_responses
 from sims.runner import EpisodeRecord
 from sims.types import CommandKind
@@ -26,28 +27,22 @@ class ResultsError(ValueError):
 
 
 # Stack config keys added after result folders were already being written, each with the value
-# every run before it had (the behaviour the key's absence meant). Only such keys belong here:
-# a key whose default changed since is not one.
-RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False}}
+# every run before it had (the behaviour the key's absence meant), by config section. Only such
+# keys belong here: a key whose default changed since is not one. The camera section is the rig's
+# own table, which datasets and checkpoints use too (before `supersample` every rig cast one ray
+# per pixel).
+RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS}
 
 
 def normalised_run_config(config: dict | None) -> dict | None:
     """A saved stack config (a run.json's or summary.json's "config") with the settings it
-    predates filled in as the values its run had, so that a folder written before a key existed
-    compares equal to a new run of the same settings (`RUN_DEFAULTS_OF_OLD_RECORDS`, and the
-    camera rig's `sims.camera.RIG_DEFAULTS_OF_OLD_RECORDS`: before `supersample` every rig cast
-    one ray per pixel)."""
+    predates filled in as the values its run had (`RUN_DEFAULTS_OF_OLD_RECORDS`), so that a
+    folder written before a key existed compares equal to a new run of the same settings."""
     if not isinstance(config, dict):
         return config
-    from sims.camera import normalised_rig
-
-    out = dict(config)
-    for section, defaults in RUN_DEFAULTS_OF_OLD_RECORDS.items():
-        if isinstance(out.get(section), dict):
-            out[section] = {**defaults, **out[section]}
-    if isinstance(out.get("camera"), dict):
-        out["camera"] = normalised_rig(out["camera"])
-    return out
+    return {section: {**RUN_DEFAULTS_OF_OLD_RECORDS[section], **value}
+            if section in RUN_DEFAULTS_OF_OLD_RECORDS and isinstance(value, dict) else value
+            for section, value in config.items()}
 
 
 def flat_keys(d: dict, prefix: str = "") -> dict:

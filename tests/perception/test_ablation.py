@@ -125,6 +125,7 @@ def test_ship_from_ablation_writes_a_loadable_checkpoint_with_the_ablation_numbe
     summary_path.write_text(json.dumps({**json.loads(summary_path.read_text()), "threads": 2}))
     man = ship_from_ablation(tmp_path / "abl", "full", tmp_path / "ckpt", small_dir=synthetic_dir, config_file=full_toml)
     assert man["commands"]["train"].endswith("--threads 2") and saved["commands"]["train"].endswith("--threads 1")
+    assert "2 torch thread(s) in this run's training" in man["notes"]
     model, _ = load_checkpoint(tmp_path / "ckpt" / "model.pt")
     assert model.config == small_config
     with pytest.raises(ShipError, match="no row 'typo'"):
