@@ -31,7 +31,8 @@ class ResultsError(ValueError):
 # keys belong here: a key whose default changed since is not one. The camera section is the rig's
 # own table, which datasets and checkpoints use too (before `supersample` every rig cast one ray
 # per pixel).
-RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS}
+RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS,
+                               "tracker": {"yaw_flip_correction": False}}
 
 
 def normalised_run_config(config: dict | None) -> dict | None:

@@ -151,6 +151,19 @@ class TrackerConfig:
     velocity_heading: bool = False
     heading_from_velocity_mps: float = 1.0
     heading_velocity_sigmas: float = 2.0
+    # A car's box looks much the same from in front and from behind, and the detector's yaw
+    # flips by about pi: in `full`'s closed-loop runs (seeds 250-252, every scenario, matched
+    # within 2 m and 50 m of the ego) 4 % of highway-dense detections are more than 2.5 rad off,
+    # 7-19 % at the junctions and the roundabout, and smoothing such a yaw in left 7 % of the
+    # highway-dense tracks more than 90 degrees off. A track with yaw 2.6 rad on a car driving
+    # along the lane at 17 m/s was read as crossing traffic, and the ego, braking and steering
+    # into the next lane, left the road (exit seed 258). With yaw_flip_correction on, a
+    # detection's yaw more than 90 degrees from the track's reference heading is turned by pi
+    # before it is smoothed in (AB3DMOT's orientation correction). The reference is the
+    # direction of the track's velocity where the heading tests above pass (whatever
+    # velocity_heading says), else the track's yaw; a birth, or the first measured detection,
+    # is checked against its own measured velocity by the same tests.
+    yaw_flip_correction: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
@@ -194,15 +207,30 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
 
-    def _heading_known(self, x: np.ndarray, P: np.ndarray) -> bool:
-        """Whether the velocity of state x (4,) with covariance P (4, 4) gives the car's heading:
-        fast enough by both of the config's tests (and moving at all: atan2(0, 0) is no heading),
-        with velocity_heading on."""
+    def _velocity_gives_heading(self, vx: float, vy: float, speed_std: float) -> bool:
+        """Whether a velocity (vx, vy) [m/s] known to speed_std [m/s] gives the car's heading:
+        fast enough by both of the config's tests (and moving at all: atan2(0, 0) is no heading)."""
         cfg = self.config
-        if not cfg.velocity_heading:
-            return False
-        speed, speed_std = math.hypot(x[2], x[3]), math.sqrt(max(P[2, 2], P[3, 3]))
+        speed = math.hypot(vx, vy)
         return speed > 0.0 and speed >= cfg.heading_from_velocity_mps and speed >= cfg.heading_velocity_sigmas * speed_std
+
+    def _heading_known(self, x: np.ndarray, P: np.ndarray) -> bool:
+        """Whether the velocity of state x (4,) with covariance P (4, 4) gives the car's heading,
+        with velocity_heading on."""
+        return self.config.velocity_heading and self._velocity_gives_heading(x[2], x[3], math.sqrt(max(P[2, 2], P[3, 3])))
+
+    def _unflipped_yaw(self, yaw: float, reference: float | None) -> float:
+        """yaw [rad], turned by pi where it is more than 90 degrees from reference [rad] (None:
+        no reference, or yaw_flip_correction off: yaw as it is), wrapped to [-pi, pi)."""
+        if reference is not None and self.config.yaw_flip_correction and abs(wrap_angle(yaw - reference)) > math.pi / 2:
+            yaw += math.pi
+        return float(wrap_angle(yaw))
+
+    def _detection_yaw(self, d: Detection) -> float:
+        """A birth's (or a first measured detection's) yaw, checked against its own measured
+        velocity (known to velocity_noise_mps) where that gives a heading."""
+        moving = d.velocity_known and self._velocity_gives_heading(d.vx, d.vy, self.config.velocity_noise_mps)
+        return self._unflipped_yaw(d.yaw, math.atan2(d.vy, d.vx) if moving else None)
 
     # ---- Kalman model -------------------------------------------------------------------------
     def _F(self, dt: float) -> np.ndarray:
@@ -291,9 +319,11 @@ class Tracker:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             velocity_known = tr.velocity_known or d.velocity_known
             if restart:
-                yaw = float(wrap_angle(d.yaw))
+                yaw = self._detection_yaw(d)
             else:
-                yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d.yaw - tr.yaw)))
+                moving = velocity_known and self._velocity_gives_heading(x[2], x[3], math.sqrt(max(P[2, 2], P[3, 3])))
+                d_yaw = self._unflipped_yaw(d.yaw, math.atan2(x[3], x[2]) if moving else tr.yaw)
+                yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d_yaw - tr.yaw)))
             if velocity_known and self._heading_known(x, P):
                 yaw = math.atan2(x[3], x[2])
             a = cfg.size_smoothing
@@ -340,7 +370,7 @@ class Tracker:
                     track_id=next_id,
                     state=np.array([d.x, d.y, d.vx, d.vy] if d.velocity_known else [d.x, d.y, 0.0, 0.0], dtype=float),
                     covariance=P0.copy() if d.velocity_known else P0_unknown,
-                    yaw=float(wrap_angle(d.yaw)),
+                    yaw=self._detection_yaw(d),
                     length=d.length,
                     width=d.width,
                     score=d.score,

@@ -117,6 +117,27 @@ def test_folder_written_before_a_config_key_existed_resumes(tmp_path, capsys):
     assert "camera.supersample (1 -> 2)" in err, err
 
 
+def test_folder_written_before_the_yaw_flip_correction_ran_without_it(tmp_path, capsys):
+    """`tracker.yaw_flip_correction` is on by default since it exists; a folder written before
+    ran without it, so today's default is another run (refused, naming the key) and the switch
+    set off resumes."""
+    out = tmp_path / "a"
+    args = ["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
+            "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    run = json.loads((out / "run.json").read_text())
+    del run["config"]["tracker"]["yaw_flip_correction"]
+    (out / "run.json").write_text(json.dumps(run))
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "tracker.yaw_flip_correction (False -> True)" in err, err
+    (out / "run.json").write_text(json.dumps(run))
+    kept = (out / "episodes.jsonl").read_text()
+    assert main(args + ["--set", "tracker.yaw_flip_correction=false"]) == 0
+    assert (out / "episodes.jsonl").read_text() == kept
+
+
 def test_console_script_exit_code(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "0", "--seed", "0", "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert proc.returncode != 0

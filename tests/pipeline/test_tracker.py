@@ -63,7 +63,9 @@ def test_heading_wraps_around_pi():
     assert abs(abs(state.tracks[0].yaw) - np.pi) < 0.1
 
 
-ON = TrackerConfig(velocity_heading=True)  # the velocity heading (off by default since stop 23)
+# The velocity heading (off by default since stop 23), alone: the yaw flip correction would
+# turn these detections' 2.3 rad by pi (its own test is below).
+ON = TrackerConfig(velocity_heading=True, yaw_flip_correction=False)
 
 
 def test_a_moving_track_heads_along_its_velocity_a_standing_one_keeps_the_yaw():
@@ -72,8 +74,12 @@ def test_a_moving_track_heads_along_its_velocity_a_standing_one_keeps_the_yaw():
     moving = [[_det(0.0, -1.0 * k, vx=0.0, vy=-10.0, yaw=-np.pi / 2 + 2.3)] for k in range(6)]
     _, state, _ = _run(moving, ON)
     assert abs(state.tracks[0].yaw - (-np.pi / 2)) < 0.05
+    # Off (the default): the detections' yaw, which is more than 90 degrees from the velocity,
+    # so the flip correction turns it by pi; without that too, the detections' yaw as read.
     _, state, _ = _run(moving)
-    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05  # off (the default): the detections' yaw
+    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3 - np.pi)) < 0.05
+    _, state, _ = _run(moving, TrackerConfig(yaw_flip_correction=False))
+    assert abs(state.tracks[0].yaw - (-np.pi / 2 + 2.3)) < 0.05
     # Standing still: the velocity has no direction to give, the detections' yaw stays.
     standing = [[_det(5.0, 5.0, vx=0.0, vy=0.0, yaw=0.7)] for _ in range(6)]
     _, state, _ = _run(standing, ON)
@@ -218,3 +224,43 @@ def test_a_first_frame_yaw_is_not_smoothed_into_the_track():
     state, _ = tracker.step(TrackerState(), [_det(0.0, 0.0, vx=20.0, yaw=0.0)], 0.1)
     state, _ = tracker.step(state, [_det(2.0, 0.0, vx=20.0, yaw=0.4)], 0.1)
     assert state.tracks[0].yaw == pytest.approx(tracker.config.yaw_smoothing * 0.4)
+
+
+NO_FLIP = TrackerConfig(yaw_flip_correction=False)
+
+
+def test_a_yaw_flipped_by_pi_is_turned_back_against_the_velocity():
+    """The detector reads a car from behind as one facing it now and then (yaw about pi off:
+    4 % of highway-dense detections). A track driving along +x at 17 m/s keeps its heading
+    through such frames; without the correction two flipped frames turn it 2.4 rad."""
+    yaws = [0.0, 0.02, -0.01, 3.05, -2.67, 0.03]  # frames 3 and 4 flipped (exit seed 258)
+    frames = [[_det(1.7 * k, 8.0, vx=17.0, yaw=y)] for k, y in enumerate(yaws)]
+    _, state, _ = _run(frames)
+    assert abs(state.tracks[0].yaw) < 0.3
+    _, state, _ = _run(frames[:5], NO_FLIP)
+    assert abs(state.tracks[0].yaw) > 2.0
+    # A car turning 0.3 rad a frame (a junction turn) is not flipped: each detection is within 90 degrees.
+    turning = [[_det(0.0, 0.0, vx=10.0, yaw=0.3 * k)] for k in range(6)]
+    _, on, _ = _run(turning)
+    _, off, _ = _run(turning, NO_FLIP)
+    assert on.tracks[0].yaw == pytest.approx(off.tracks[0].yaw)
+
+
+def test_a_birth_is_checked_against_its_own_velocity_a_standing_track_against_its_yaw():
+    # Born facing backwards against its measured velocity (+x at 20 m/s): turned to about 0.
+    tracker = Tracker()
+    state, _ = tracker.step(TrackerState(), [_det(0.0, 0.0, vx=20.0, yaw=3.1)], 0.1)
+    assert abs(state.tracks[0].yaw - (3.1 - np.pi)) < 1e-9
+    # Too slow for the velocity to give a heading (under 2 sigma of 1.5 m/s): the yaw as read.
+    state, _ = tracker.step(TrackerState(), [_det(0.0, 0.0, vx=2.0, yaw=3.1)], 0.1)
+    assert state.tracks[0].yaw == pytest.approx(3.1)
+    # A standing car's flipped detection is judged against the track's own yaw.
+    standing = [[_det(5.0, 5.0, vx=0.0, vy=0.0, yaw=y)] for y in (0.7, 0.7, 0.7 + np.pi, 0.7)]
+    _, state, _ = _run(standing)
+    assert state.tracks[0].yaw == pytest.approx(0.7)
+    _, state, _ = _run(standing[:3], NO_FLIP)
+    assert abs(state.tracks[0].yaw - 0.7) > 1.0
+    # An episode's first frame (velocity not measured) has no reference: the yaw as read.
+    first = Detection(0.0, 0.0, 3.1, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
+    state, _ = tracker.step(TrackerState(), [first], 0.1)
+    assert state.tracks[0].yaw == pytest.approx(3.1)
