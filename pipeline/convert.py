@@ -153,9 +153,11 @@ def lane_context(obs: Observation, ahead_m: float, behind_m: float):
         ref_lane, then = road.reference_lane(current, route)
     else:
         ref_lane, then = current, ()
-    # The current lane continues along the route when it is on it, else straight-most.
-    current_then = then if ref_lane == current else tuple(r for r in route if r != current and (r[0], r[1]) != (current[0], current[1]))
-    sample = lambda lane, nxt: lane_path(road.sample_path(lane, nxt, ego.position, behind_m, ahead_m))
+    # The current lane continues along the route from its end node on (never into the route's
+    # lanes behind the ego: on the merge and in the roundabout it jumped 160-310 m back), else
+    # straight-most; both paths without a sideways jump where the map allows (sample_path).
+    current_then = then if ref_lane == current else road.route_after(current[1], route)
+    sample = lambda lane, nxt: lane_path(road.sample_path(lane, nxt, ego.position, behind_m, ahead_m, continuous=True))
     current_path = sample(current, current_then)
     reference_path = current_path if ref_lane == current else sample(ref_lane, then)
     left = road.side_lane(current, -1)

@@ -161,7 +161,7 @@ class RoadMap:
                 break
         if target_id is None and route:
             target_id = min(route[0][2], self.group_size(current) - 1)
-        later = self._route_after(b, route)
+        later = self.route_after(b, route)
         if target_id is None or target_id == i:
             return current, later
         step = 1 if target_id > i else -1
@@ -171,7 +171,7 @@ class RoadMap:
         return candidate, later
 
     @staticmethod
-    def _route_after(node: str, route: tuple[LaneIndex, ...]) -> tuple[LaneIndex, ...]:
+    def route_after(node: str, route: tuple[LaneIndex, ...]) -> tuple[LaneIndex, ...]:
         """The part of the route that starts at `node` (the end of the lane the ego is on):
         never the lanes behind the ego."""
         for k, lane in enumerate(route):
@@ -187,15 +187,30 @@ class RoadMap:
         behind_m: float = 10.0,
         ahead_m: float = 120.0,
         step_m: float = 2.0,
+        continuous: bool = False,
     ) -> SampledLane:
         """Sample the lane sequence start_lane, then..., continued straight-most, from behind_m
-        before the projection of from_xy to ahead_m after it."""
+        before the projection of from_xy to ahead_m after it.
+
+        continuous: the path a vehicle can drive without a sideways jump. A lane of `then` that
+        does not start at the end node of the one before is skipped, and one that starts more
+        than CONTINUITY_TOLERANCE_M from that lane's end gives way to the lane of its own
+        segment that starts there, if there is one (a route's lane beside it is reached by a
+        lane change once on that segment, `reference_lane`). Why: the exit route begins on the
+        exit lane, which starts 4-12 m to the right of the highway lane before it; the
+        planners' paths jumped there, and the MPC, ten metres before the jump, steered the ego
+        through the lane change in one second and off the road (exit seed 258). Where no lane of
+        the segment starts there (a roundabout's exit leaves the ring 7.7 m from its inner
+        lane), the path jumps as before. False (the scenario's route, whose length the metrics
+        measure): the lanes as given."""
         sequence = [start_lane]
         lane0 = self.lane(start_lane)
         s0, _ = lane0.local_coordinates(np.asarray(from_xy, dtype=float))
         total = lane0.length - s0
         queue = list(then)
         while total < ahead_m + step_m and len(sequence) < 20:
+            if continuous:
+                queue = self._continuing(sequence[-1], queue)
             nxt = queue.pop(0) if queue else self.next_lane(sequence[-1])
             if nxt is None or not self.has_lane(nxt):
                 break
@@ -243,6 +258,26 @@ class RoadMap:
             speed_limit_mps=limits,
             lanes=tuple(lanes_used),
         )
+
+    CONTINUITY_TOLERANCE_M = 1.0  # [m] a lane starting farther than this from the last one's end is a jump
+
+    def _continuing(self, last: LaneIndex, queue: list[LaneIndex]) -> list[LaneIndex]:
+        """`queue` (lanes to follow `last`) without its leading lanes that do not start at
+        last's end node, its first lane replaced by the lane of that lane's segment that starts
+        where `last` ends (within CONTINUITY_TOLERANCE_M), if it does not and one does."""
+        queue = list(queue)
+        while queue and queue[0][0] != last[1]:
+            queue.pop(0)
+        if not queue or not self.has_lane(queue[0]):
+            return queue
+        end = self.lane(last).position(self.lane(last).length, 0.0)
+        gap = lambda idx: float(np.hypot(*(self.lane(idx).position(0.0, 0.0) - end)))
+        a, b, _ = queue[0]
+        if gap(queue[0]) > self.CONTINUITY_TOLERANCE_M:
+            best = min(((a, b, j) for j in range(self.group_size(queue[0]))), key=gap)
+            if gap(best) <= self.CONTINUITY_TOLERANCE_M:
+                queue[0] = best
+        return queue
 
     def _edge_profile(self, index: LaneIndex) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s grid, left edge, right edge) of one lane, computed once per lane: the distance from

@@ -134,3 +134,74 @@ def test_the_lane_source_falls_back_to_the_anchored_modes():
             np.testing.assert_allclose(a.positions, b.positions, atol=1e-12)
         # and they are the anchored modes, not the raw ones: moved onto the track's position
         np.testing.assert_allclose(lane_ob.forecasts[0].positions[0], track.position + 0.1 * track.velocity, atol=1e-12)
+
+
+def _exit_road() -> RoadMap:
+    """The exit scenario's layout, small: a -> b with lanes at y = 0, 4; b -> c with those and
+    an exit lane at y = 8 (lane 2, starting beside them at x = 100); c -> x, the exit ramp from
+    the exit lane's end, and c -> d, the highway going on."""
+    from highway_env.road.lane import StraightLane
+
+    net = RoadNetwork()
+    for i in range(2):
+        net.add_lane("a", "b", StraightLane([0.0, 4.0 * i], [100.0, 4.0 * i]))
+    for i in range(3):
+        net.add_lane("b", "c", StraightLane([100.0, 4.0 * i], [200.0, 4.0 * i]))
+    for i in range(2):
+        net.add_lane("c", "d", StraightLane([200.0, 4.0 * i], [400.0, 4.0 * i]))
+    net.add_lane("c", "x", StraightLane([200.0, 8.0], [300.0, 60.0]))
+    return RoadMap(net)
+
+
+def _largest_step(path) -> float:
+    return float(np.max(np.hypot(*np.diff(np.asarray(path.points), axis=0).T)))
+
+
+def test_the_planners_paths_reach_an_exit_lane_by_a_lane_change_not_a_jump():
+    """The exit route begins on the exit lane, 4-8 m beside the highway lane before it: the
+    paths the planners follow stay in their lane to the segment's start (the lane change comes
+    on it, from `reference_lane`), where the scenario's route, whose length the metrics
+    measure, keeps the lanes as given."""
+    from pipeline.convert import lane_context
+    from sims.types import Command, CommandKind, Observation
+
+    road = _exit_road()
+    route = (("b", "c", 2), ("c", "x", 0))
+    jumped = road.sample_path(("a", "b", 1), route, np.array([80.0, 4.0]), 10.0, 60.0)
+    assert jumped.lanes[:2] == (("a", "b", 1), ("b", "c", 2)) and _largest_step(jumped) > 4.0
+    kept = road.sample_path(("a", "b", 1), route, np.array([80.0, 4.0]), 10.0, 60.0, continuous=True)
+    assert kept.lanes[:2] == (("a", "b", 1), ("b", "c", 1)) and _largest_step(kept) <= 2.0 + 1e-9
+    np.testing.assert_allclose(np.asarray(kept.points)[:, 1], 4.0)
+    ego = _car(80.0, 0.0, 0.0, 20.0, ("a", "b", 0))  # two lanes left of the exit lane
+    obs = Observation(0, 0.0, 0.1, ego, (), Command(CommandKind.TAKE_EXIT, 0, route), road)
+    reference, current, *_ = lane_context(obs, 60.0, 10.0)
+    for path, y in ((reference, 4.0), (current, 0.0)):  # one lane toward the route, and the ego's own
+        assert _largest_step(path) <= 2.0 + 1e-9
+        np.testing.assert_allclose(np.asarray(path.points)[:, 1], y)
+    # On the exit lane's segment, one lane left of it: the reference is the exit lane, and
+    # from there the ramp (a lane of the route that starts where it ends).
+    beside = _car(150.0, 4.0, 0.0, 20.0, ("b", "c", 1))
+    obs = Observation(0, 0.0, 0.1, beside, (), Command(CommandKind.TAKE_EXIT, 0, route), road)
+    reference, *_ = lane_context(obs, 120.0, 10.0)
+    assert np.asarray(reference.points)[0, 1] == 8.0 and np.asarray(reference.points)[-1, 1] > 30.0
+    # Where no lane of the next segment starts at the lane's end (the ramp leaves from the
+    # exit lane only), the path jumps as before: nothing better to follow.
+    ramp = road.sample_path(("b", "c", 1), (("c", "x", 0),), np.array([150.0, 4.0]), 10.0, 120.0, continuous=True)
+    assert ramp.lanes == (("b", "c", 1), ("c", "x", 0))
+
+
+def test_the_current_lanes_path_never_runs_into_the_routes_lanes_behind_the_ego():
+    """The route keeps the lanes the ego has driven; the current lane's path used to go on into
+    them (on the merge it jumped 310 m back)."""
+    from pipeline.convert import lane_context
+    from sims.types import Command, CommandKind, Observation
+
+    road = _exit_road()
+    route = (("a", "b", 0), ("b", "c", 0), ("c", "d", 0))
+    ego = _car(150.0, 4.0, 0.0, 20.0, ("b", "c", 1))  # beside the route, past its first lane
+    obs = Observation(0, 0.0, 0.1, ego, (), Command(CommandKind.KEEP_LANE, 0, route), road)
+    _, current, *_ = lane_context(obs, 100.0, 10.0)
+    points = np.asarray(current.points)
+    assert _largest_step(current) <= 2.0 + 1e-9 and np.all(np.diff(points[:, 0]) > 0)
+    behind = road.sample_path(("b", "c", 1), (("a", "b", 0), ("c", "d", 1)), ego.position, 10.0, 100.0, continuous=True)
+    assert behind.lanes == (("b", "c", 1), ("c", "d", 1))
