@@ -162,7 +162,10 @@ class TrackerConfig:
     # before it is smoothed in (AB3DMOT's orientation correction). The reference is the
     # direction of the track's velocity where the heading tests above pass (whatever
     # velocity_heading says), else the track's yaw; a birth, or the first measured detection,
-    # is checked against its own measured velocity by the same tests.
+    # is checked against its own measured velocity by the same tests. On fresh seeds 270-289
+    # (all eight scenarios, 160 episodes, README "Measured results", stop 33) `full` crashed in
+    # 18 against 21 without it (1 only with it, 4 only without) and failed (crashed or ended off
+    # the road) in 20 against 25: fewer, not significantly so (sign test p = 0.18).
     yaw_flip_correction: bool = True
 
     def __post_init__(self) -> None:

@@ -198,8 +198,9 @@ class RoadMap:
         segment that starts there, if there is one (a route's lane beside it is reached by a
         lane change once on that segment, `reference_lane`). Why: the exit route begins on the
         exit lane, which starts 4-12 m to the right of the highway lane before it; the
-        planners' paths jumped there, and the MPC, ten metres before the jump, steered the ego
-        through the lane change in one second and off the road (exit seed 258). Where no lane of
+        planners' paths jumped there, and the MPC planned two lane changes as one (exit seed
+        258, `full`: from y = 4 m to the exit lane at y = 12 m within 35 m at 10 m/s; one lane
+        toward the route, as `reference_lane` means, is y = 8 m). Where no lane of
         the segment starts there (a roundabout's exit leaves the ring 7.7 m from its inner
         lane), the path jumps as before. False (the scenario's route, whose length the metrics
         measure): the lanes as given."""
