@@ -95,18 +95,26 @@ def test_resume_into_another_runs_folder_names_the_difference(tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "holds episodes of another run: stack ('idm' -> 'mpc-gt')" in err[0], err
 
 
+def _old_folder(out, *keys: str) -> tuple[list[str], dict]:
+    """A short idm run into `out` whose run.json then loses the config keys ("section.key"), as
+    a folder written before they existed; its arguments and that run.json."""
+    args = ["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
+            "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    run = json.loads((out / "run.json").read_text())
+    for key in keys:
+        section, name = key.split(".")
+        del run["config"][section][name]
+    (out / "run.json").write_text(json.dumps(run))
+    return args, run
+
+
 def test_folder_written_before_a_config_key_existed_resumes(tmp_path, capsys):
     """A run.json from before `camera.supersample` and `run.ground_truth_crossing_modes` existed
     counts as one ray per pixel and no ground-truth modes: the same command resumes into it, and
     another value is refused naming the key."""
     out = tmp_path / "a"
-    args = ["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
-            "--no-progress", "--out", str(out)]
-    assert main(args) == 0
-    run = json.loads((out / "run.json").read_text())
-    del run["config"]["camera"]["supersample"]
-    del run["config"]["run"]["ground_truth_crossing_modes"]
-    (out / "run.json").write_text(json.dumps(run))
+    args, run = _old_folder(out, "camera.supersample", "run.ground_truth_crossing_modes")
     kept = (out / "episodes.jsonl").read_text()
     assert main(args) == 0
     assert (out / "episodes.jsonl").read_text() == kept
@@ -122,12 +130,7 @@ def test_folder_written_before_the_yaw_flip_correction_ran_without_it(tmp_path, 
     ran without it, so today's default is another run (refused, naming the key) and the switch
     set off resumes."""
     out = tmp_path / "a"
-    args = ["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
-            "--no-progress", "--out", str(out)]
-    assert main(args) == 0
-    run = json.loads((out / "run.json").read_text())
-    del run["config"]["tracker"]["yaw_flip_correction"]
-    (out / "run.json").write_text(json.dumps(run))
+    args, run = _old_folder(out, "tracker.yaw_flip_correction")
     capsys.readouterr()
     assert main(args) == 2
     err = capsys.readouterr().err
