@@ -62,7 +62,10 @@ class Track:
     start and the velocity their constant-velocity part was built on (None with no forecasts);
     velocity_known: False while the track was only matched to detections without a measured
     velocity (its velocity is then a placeholder 0: the track is not confirmed, and at its first
-    match with a measured velocity its state and yaw restart from that detection, as at a birth)."""
+    match with a measured velocity its state and yaw restart from that detection, as at a birth);
+    yaw_disagreements: consecutive matched detections whose yaw was turned by pi against the
+    track's own yaw (TrackerConfig.yaw_flip_correction; a track whose yaw was the flipped one
+    gives way after YAW_FLIP_PERSISTENCE of them)."""
 
     track_id: int
     state: np.ndarray
@@ -79,6 +82,7 @@ class Track:
     forecast_probs: np.ndarray | None = None
     forecast_origin: np.ndarray | None = None
     velocity_known: bool = True
+    yaw_disagreements: int = 0
 
     @property
     def position(self) -> np.ndarray:
@@ -161,8 +165,12 @@ class TrackerConfig:
     # detection's yaw more than 90 degrees from the track's reference heading is turned by pi
     # before it is smoothed in (AB3DMOT's orientation correction). The reference is the
     # direction of the track's velocity where the heading tests above pass (whatever
-    # velocity_heading says), else the track's yaw; a birth, or the first measured detection,
-    # is checked against its own measured velocity by the same tests. On fresh seeds 270-289
+    # velocity_heading says), and the track's own yaw is put on the velocity's side too (a track
+    # born slow and flipped would otherwise swing through 90 degrees once its velocity is
+    # known); else the track's yaw, which gives way to YAW_FLIP_PERSISTENCE detections in a row
+    # that disagree with it (a standing car born flipped would keep that yaw for good; found in
+    # review). A birth, or the first measured detection, is checked against its own measured
+    # velocity by the same tests. On fresh seeds 270-289
     # (all eight scenarios, 160 episodes, README "Measured results", stop 33) `full` crashed in
     # 18 against 21 without it (1 only with it, 4 only without) and failed (crashed or ended off
     # the road) in 20 against 25: fewer, not significantly so (sign test p = 0.18).
@@ -228,6 +236,25 @@ class Tracker:
         if reference is not None and self.config.yaw_flip_correction and abs(wrap_angle(yaw - reference)) > math.pi / 2:
             yaw += math.pi
         return float(wrap_angle(yaw))
+
+    # Detections in a row that disagree with a track's own yaw (turned by pi) before the track's
+    # yaw is taken to be the flipped one: the detector's flips seldom last that long.
+    YAW_FLIP_PERSISTENCE = 3
+
+    def _smoothed_yaw(self, tr: Track, d: Detection, velocity_heading: float | None) -> tuple[float, int]:
+        """The track's yaw after matching d, and its yaw_disagreements. velocity_heading [rad]:
+        the direction of the track's velocity where that gives its heading, else None."""
+        yaw, disagreements = tr.yaw, 0
+        if velocity_heading is not None:
+            yaw = self._unflipped_yaw(yaw, velocity_heading)
+            d_yaw = self._unflipped_yaw(d.yaw, velocity_heading)
+        else:
+            d_yaw = self._unflipped_yaw(d.yaw, yaw)
+            if abs(wrap_angle(d_yaw - d.yaw)) > 1e-9:  # turned against the track's yaw
+                disagreements = tr.yaw_disagreements + 1
+                if disagreements >= self.YAW_FLIP_PERSISTENCE:
+                    yaw, d_yaw, disagreements = self._unflipped_yaw(yaw, d.yaw), float(wrap_angle(d.yaw)), 0
+        return float(wrap_angle(yaw + self.config.yaw_smoothing * wrap_angle(d_yaw - yaw))), disagreements
 
     def _detection_yaw(self, d: Detection) -> float:
         """A birth's (or a first measured detection's) yaw, checked against its own measured
@@ -321,12 +348,12 @@ class Tracker:
             else:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             velocity_known = tr.velocity_known or d.velocity_known
+            disagreements = 0
             if restart:
                 yaw = self._detection_yaw(d)
             else:
                 moving = velocity_known and self._velocity_gives_heading(x[2], x[3], math.sqrt(max(P[2, 2], P[3, 3])))
-                d_yaw = self._unflipped_yaw(d.yaw, math.atan2(x[3], x[2]) if moving else tr.yaw)
-                yaw = float(wrap_angle(tr.yaw + cfg.yaw_smoothing * wrap_angle(d_yaw - tr.yaw)))
+                yaw, disagreements = self._smoothed_yaw(tr, d, math.atan2(x[3], x[2]) if moving else None)
             if velocity_known and self._heading_known(x, P):
                 yaw = math.atan2(x[3], x[2])
             a = cfg.size_smoothing
@@ -347,6 +374,7 @@ class Tracker:
                     forecast_probs=d.forecast_probs,
                     forecast_origin=_origin(d),
                     velocity_known=velocity_known,
+                    yaw_disagreements=disagreements,
                 )
             )
             report_matches.append((tr.track_id, j))

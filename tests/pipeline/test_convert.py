@@ -203,5 +203,9 @@ def test_the_current_lanes_path_never_runs_into_the_routes_lanes_behind_the_ego(
     _, current, *_ = lane_context(obs, 100.0, 10.0)
     points = np.asarray(current.points)
     assert _largest_step(current) <= 2.0 + 1e-9 and np.all(np.diff(points[:, 0]) > 0)
+    # Both guards: the route from the lane's end node on, and a continuous path that skips a
+    # lane not starting there (either alone keeps this path from running back).
+    assert road.route_after("c", route) == (("c", "d", 0),)
+    assert road.sample_path(("b", "c", 1), road.route_after("c", route), ego.position, 10.0, 100.0).lanes[:2] == (("b", "c", 1), ("c", "d", 0))
     behind = road.sample_path(("b", "c", 1), (("a", "b", 0), ("c", "d", 1)), ego.position, 10.0, 100.0, continuous=True)
     assert behind.lanes == (("b", "c", 1), ("c", "d", 1))

@@ -264,3 +264,30 @@ def test_a_birth_is_checked_against_its_own_velocity_a_standing_track_against_it
     first = Detection(0.0, 0.0, 3.1, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
     state, _ = tracker.step(TrackerState(), [first], 0.1)
     assert state.tracks[0].yaw == pytest.approx(3.1)
+
+
+def test_a_track_born_flipped_gives_way_to_the_detections_or_to_its_velocity():
+    """Found in review: against its own yaw alone, a standing car born flipped kept that yaw for
+    good, and a slow one born flipped swung through 90 degrees once its velocity was known."""
+    # Standing, born at 0.7 + pi, then read at 0.7: after YAW_FLIP_PERSISTENCE frames in a row
+    # the track's yaw turns, and it settles on 0.7 as without the correction.
+    standing = [[_det(5.0, 5.0, vx=0.0, vy=0.0, yaw=0.7 + np.pi)]] + [[_det(5.0, 5.0, vx=0.0, vy=0.0, yaw=0.7)] for _ in range(15)]
+    tracker, state, _ = _run(standing)
+    assert abs(state.tracks[0].yaw - 0.7) < 0.01
+    _, early, _ = _run(standing[: Tracker.YAW_FLIP_PERSISTENCE])  # fewer disagreements: the yaw holds
+    assert abs(abs(early.tracks[0].yaw - 0.7) - np.pi) < 0.01
+    # Born slow (no heading from its velocity) at pi - 0.05, then speeding up along +x and read
+    # at 0: the yaw goes over to the velocity's side without passing through 90 degrees.
+    frames, x = [], 0.0
+    for k in range(12):
+        v = 1.0 + 2.0 * k
+        x += 0.1 * v
+        frames.append([_det(x, 0.0, vx=v, yaw=np.pi - 0.05 if k == 0 else 0.0)])
+    tracker = Tracker()
+    state = TrackerState()
+    yaws = []
+    for dets in frames:
+        state, _ = tracker.step(state, dets, 0.1)
+        yaws.append(state.tracks[0].yaw)
+    assert all(min(abs(y), abs(abs(y) - np.pi)) < 0.3 for y in yaws), yaws  # never sideways
+    assert abs(yaws[-1]) < 0.05
