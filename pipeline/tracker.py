@@ -225,17 +225,19 @@ class Tracker:
         speed = math.hypot(vx, vy)
         return speed > 0.0 and speed >= cfg.heading_from_velocity_mps and speed >= cfg.heading_velocity_sigmas * speed_std
 
-    def _heading_known(self, x: np.ndarray, P: np.ndarray) -> bool:
-        """Whether the velocity of state x (4,) with covariance P (4, 4) gives the car's heading,
-        with velocity_heading on."""
-        return self.config.velocity_heading and self._velocity_gives_heading(x[2], x[3], math.sqrt(max(P[2, 2], P[3, 3])))
+    def _state_heading(self, x: np.ndarray, P: np.ndarray) -> float | None:
+        """The direction [rad] of the velocity of state x (4,) with covariance P (4, 4) where it
+        gives the car's heading (`_velocity_gives_heading`), else None."""
+        return math.atan2(x[3], x[2]) if self._velocity_gives_heading(x[2], x[3], math.sqrt(max(P[2, 2], P[3, 3]))) else None
+
+    def _flipped(self, yaw: float, reference: float | None) -> bool:
+        """Whether yaw [rad] is more than 90 degrees from reference [rad], with
+        yaw_flip_correction on (never with no reference)."""
+        return reference is not None and self.config.yaw_flip_correction and abs(wrap_angle(yaw - reference)) > math.pi / 2
 
     def _unflipped_yaw(self, yaw: float, reference: float | None) -> float:
-        """yaw [rad], turned by pi where it is more than 90 degrees from reference [rad] (None:
-        no reference, or yaw_flip_correction off: yaw as it is), wrapped to [-pi, pi)."""
-        if reference is not None and self.config.yaw_flip_correction and abs(wrap_angle(yaw - reference)) > math.pi / 2:
-            yaw += math.pi
-        return float(wrap_angle(yaw))
+        """yaw [rad], turned by pi where it is `_flipped` against reference, wrapped to [-pi, pi)."""
+        return float(wrap_angle(yaw + math.pi if self._flipped(yaw, reference) else yaw))
 
     # Detections in a row that disagree with a track's own yaw (turned by pi) before the track's
     # yaw is taken to be the flipped one: the detector's flips seldom last that long.
@@ -248,12 +250,14 @@ class Tracker:
         if velocity_heading is not None:
             yaw = self._unflipped_yaw(yaw, velocity_heading)
             d_yaw = self._unflipped_yaw(d.yaw, velocity_heading)
+        elif self._flipped(d.yaw, yaw):
+            disagreements = tr.yaw_disagreements + 1
+            if disagreements < self.YAW_FLIP_PERSISTENCE:
+                d_yaw = self._unflipped_yaw(d.yaw, yaw)
+            else:  # the track's yaw was the flipped one
+                yaw, d_yaw, disagreements = self._unflipped_yaw(yaw, d.yaw), float(wrap_angle(d.yaw)), 0
         else:
-            d_yaw = self._unflipped_yaw(d.yaw, yaw)
-            if abs(wrap_angle(d_yaw - d.yaw)) > 1e-9:  # turned against the track's yaw
-                disagreements = tr.yaw_disagreements + 1
-                if disagreements >= self.YAW_FLIP_PERSISTENCE:
-                    yaw, d_yaw, disagreements = self._unflipped_yaw(yaw, d.yaw), float(wrap_angle(d.yaw)), 0
+            d_yaw = d.yaw
         return float(wrap_angle(yaw + self.config.yaw_smoothing * wrap_angle(d_yaw - yaw))), disagreements
 
     def _detection_yaw(self, d: Detection) -> float:
@@ -349,13 +353,13 @@ class Tracker:
                 x, P = kf_update(tr.state, tr.covariance, np.array([d.x, d.y]), R[:2, :2], H[:2])
             velocity_known = tr.velocity_known or d.velocity_known
             disagreements = 0
+            heading = self._state_heading(x, P) if velocity_known else None
             if restart:
                 yaw = self._detection_yaw(d)
             else:
-                moving = velocity_known and self._velocity_gives_heading(x[2], x[3], math.sqrt(max(P[2, 2], P[3, 3])))
-                yaw, disagreements = self._smoothed_yaw(tr, d, math.atan2(x[3], x[2]) if moving else None)
-            if velocity_known and self._heading_known(x, P):
-                yaw = math.atan2(x[3], x[2])
+                yaw, disagreements = self._smoothed_yaw(tr, d, heading)
+            if heading is not None and cfg.velocity_heading:
+                yaw = heading
             a = cfg.size_smoothing
             hits = tr.hits + 1
             new_tracks.append(
