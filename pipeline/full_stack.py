@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.convert import LANE_FORECAST_MIN_SPEED_MPS, lane_following_forecast
 from planner.types import Forecast, Obstacle
 from pipeline.stacks import FORECAST_SOURCES, PlannerAgent, StackConfig
-from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
+from pipeline.tracker import Detection, Track, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
 from sims.runner import EpisodeInfo
 from sims.types import Observation
 
@@ -224,6 +224,15 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
     return tuple(out)
 
 
+def moving_with_ego(track: Track, ego) -> Track:
+    """A provisional track (TrackerConfig.report_first_frame: an episode's first frame, no
+    velocity or yaw measured) as the planner sees it: moving with the ego's velocity and heading,
+    zero relative motion. The tracker's own state keeps its placeholder and restarts from the
+    next measured detection."""
+    velocity = ego.speed * np.array([np.cos(ego.heading), np.sin(ego.heading)])
+    return dataclasses.replace(track, state=np.concatenate([track.state[:2], velocity]), yaw=float(ego.heading))
+
+
 def pose_history(obs: Observation, feedback: bool, min_history: int = 3) -> list[tuple[float, float, float]]:
     """The ego pose history (x, y, heading), oldest first, the current pose last: the executed
     poses (feedback) or a straight-ahead history at the current pose (feedback off: fixed
@@ -290,7 +299,8 @@ class FullStackAgent(PlannerAgent):
         events.extend(f"tracker:{e}" for e in report.events if e != "no_detections" or dets is not None)
         run = self.config.run
         steps = int(round(run.forecast_horizon_s / obs.dt_s))
-        tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
+        tracks = [t if t.velocity_known else moving_with_ego(t, obs.ego)
+                  for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
         obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability,
                                         forecast_source=pc.forecast_source,
                                         inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m),

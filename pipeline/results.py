@@ -32,7 +32,7 @@ class ResultsError(ValueError):
 # own table, which datasets and checkpoints use too (before `supersample` every rig cast one ray
 # per pixel).
 RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS,
-                               "tracker": {"yaw_flip_correction": False}}
+                               "tracker": {"yaw_flip_correction": False, "report_first_frame": False}}
 
 
 def normalised_run_config(config: dict | None) -> dict | None:

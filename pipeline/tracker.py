@@ -65,7 +65,10 @@ class Track:
     match with a measured velocity its state and yaw restart from that detection, as at a birth);
     yaw_disagreements: consecutive matched detections whose yaw was turned by pi against the
     track's own yaw (TrackerConfig.yaw_flip_correction; a track whose yaw was the flipped one
-    gives way after YAW_FLIP_PERSISTENCE of them)."""
+    gives way after YAW_FLIP_PERSISTENCE of them); provisional: reported although not confirmed,
+    for its birth frame only -- born from a detection without a measured velocity
+    (TrackerConfig.report_first_frame), so its velocity and yaw are no estimate and whoever reads
+    it supplies a prior (the full stack: the ego's motion, `pipeline.full_stack`)."""
 
     track_id: int
     state: np.ndarray
@@ -83,6 +86,7 @@ class Track:
     forecast_origin: np.ndarray | None = None
     velocity_known: bool = True
     yaw_disagreements: int = 0
+    provisional: bool = False
 
     @property
     def position(self) -> np.ndarray:
@@ -175,6 +179,18 @@ class TrackerConfig:
     # stop 33's path change crashed in 18 against 21 before both (2 only now, 5 only before):
     # fewer, not significantly so (sign test p = 0.45).
     yaw_flip_correction: bool = True
+    # At an episode's first frame the perception has a one-frame history: no velocity is
+    # measured (and the yaw is poor, see the restart in step()), so no track can be confirmed
+    # and the planner drove its first 0.1 s as on an empty road, while mpc-gt already reacted.
+    # With report_first_frame on, such births are reported at their birth frame as provisional
+    # tracks (SORT reports every track in its first min_hits frames for the same reason); at the
+    # next frame they restart from their first measured detection as before, and are confirmed
+    # then or dropped from the report. The full stack gives them the ego's velocity and heading
+    # (zero relative motion: the neutral guess for traffic around the ego). Measured on the
+    # first-second highway-dense crashes of stop 33 (seeds 278, 283, 286, 287: the car 10 m ahead
+    # closing, and changing lanes with the ego, whose lane change started a frame after
+    # mpc-gt's): all four survive with it; the suite: README "Measured results", stop 34.
+    report_first_frame: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_m", "mahalanobis_gate", "duplicate_radius_m", "accel_noise_mps2", "position_noise_m", "velocity_noise_mps"):
@@ -310,7 +326,7 @@ class Tracker:
         predicted = []
         for tr in state.tracks:
             x, P = kf_predict(tr.state, tr.covariance, F, Q)
-            predicted.append(replace(tr, state=x, covariance=P, age=tr.age + 1))
+            predicted.append(replace(tr, state=x, covariance=P, age=tr.age + 1, provisional=False))
         # Association: Hungarian on centre distance (or Mahalanobis), gated.
         matches: list[tuple[int, int]] = []
         if predicted and dets:
@@ -413,6 +429,7 @@ class Tracker:
                     misses=0,
                     age=0,
                     confirmed=cfg.min_hits <= 1 and d.velocity_known,
+                    provisional=cfg.report_first_frame and not d.velocity_known,
                     forecasts=d.forecasts,
                     forecast_probs=d.forecast_probs,
                     forecast_origin=_origin(d),
@@ -442,8 +459,9 @@ class Tracker:
 
     @staticmethod
     def reported(state: TrackerState) -> tuple[Track, ...]:
-        """Confirmed tracks (what the planner sees)."""
-        return tuple(t for t in state.tracks if t.confirmed)
+        """Confirmed and provisional tracks (what the planner sees; a provisional track's
+        velocity and yaw are placeholders, `Track.velocity_known` is False)."""
+        return tuple(t for t in state.tracks if t.confirmed or t.provisional)
 
 
 def _origin(d: Detection) -> np.ndarray | None:

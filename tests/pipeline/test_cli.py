@@ -125,19 +125,20 @@ def test_folder_written_before_a_config_key_existed_resumes(tmp_path, capsys):
     assert "camera.supersample (1 -> 2)" in err, err
 
 
-def test_folder_written_before_the_yaw_flip_correction_ran_without_it(tmp_path, capsys):
-    """`tracker.yaw_flip_correction` is on by default since it exists; a folder written before
-    ran without it, so today's default is another run (refused, naming the key) and the switch
-    set off resumes."""
+@pytest.mark.parametrize("key", ["tracker.yaw_flip_correction", "tracker.report_first_frame"])
+def test_folder_written_before_a_tracker_switch_ran_without_it(tmp_path, capsys, key):
+    """`tracker.yaw_flip_correction` (stop 33) and `tracker.report_first_frame` (stop 34) are on
+    by default since they exist; a folder written before ran without them, so today's default is
+    another run (refused, naming the key) and the switch set off resumes."""
     out = tmp_path / "a"
-    args, run = _old_folder(out, "tracker.yaw_flip_correction")
+    args, run = _old_folder(out, key)
     capsys.readouterr()
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert "tracker.yaw_flip_correction (False -> True)" in err, err
+    assert f"{key} (False -> True)" in err, err
     (out / "run.json").write_text(json.dumps(run))
     kept = (out / "episodes.jsonl").read_text()
-    assert main(args + ["--set", "tracker.yaw_flip_correction=false"]) == 0
+    assert main(args + ["--set", f"{key}=false"]) == 0
     assert (out / "episodes.jsonl").read_text() == kept
 
 

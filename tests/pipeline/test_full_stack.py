@@ -72,24 +72,34 @@ def test_full_stack_survives_faults_and_records_them():
 
 def test_the_first_frames_standing_car_never_reaches_the_planner():
     """Like the real perception, the script says at its first frame that its history held one
-    frame, and reports the car ahead (driving at the ego's 25 m/s) standing there. At the next
-    frame the planner sees the car at the measured 25 m/s; with the first reading trusted it saw
-    it at about 4 m/s, a car to brake hard for."""
+    frame, and reports the car ahead (driving at the ego's 25 m/s) standing there, its yaw off.
+    The planner sees that first car moving with the ego (its speed and heading), not standing:
+    with the first reading trusted it saw it at about 4 m/s, a car to brake hard for; without
+    the first frame reported (tracker.report_first_frame=false) it saw an empty road. At the
+    next frame it sees the car at the measured 25 m/s."""
     class FirstFrame(ScriptedPerception):
         def step(self, *args):
             k = self.calls
             dets = super().step(*args)
             dets.boxes[:, 7] = 0.0 if k == 0 else 25.0
+            dets.boxes[:, 6] = 2.0 if k == 0 else 0.0
             return dataclasses.replace(dets, history_frames=min(k + 1, 3))
 
-    config = load_stack_config(None, ("mpc.solver.compile_functions=false",))
-    agent = FullStackAgent("full", FirstFrame(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
-    seen = []
-    agent.planner.plan = (lambda plan: lambda inp, *a, **k: (seen.append(inp.obstacles), plan(inp, *a, **k))[1])(agent.planner.plan)
-    run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=3)
-    assert seen[0] == ()
-    (car,) = seen[1]
+    def planner_inputs(*overrides):
+        config = load_stack_config(None, ("mpc.solver.compile_functions=false", *overrides))
+        agent = FullStackAgent("full", FirstFrame(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
+        seen = []
+        agent.planner.plan = (lambda plan: lambda inp, *a, **k: (seen.append(inp), plan(inp, *a, **k))[1])(agent.planner.plan)
+        run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=3)
+        return seen
+
+    seen = planner_inputs()
+    (first,) = seen[0].obstacles
+    assert first.speed == pytest.approx(seen[0].ego.speed) and seen[0].ego.speed > 20.0
+    assert first.heading == pytest.approx(seen[0].ego.heading)
+    (car,) = seen[1].obstacles
     assert car.speed == pytest.approx(25.0, abs=0.5)
+    assert planner_inputs("tracker.report_first_frame=false")[0].obstacles == ()
 
 
 class _FrameMissingCamera:

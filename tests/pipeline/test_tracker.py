@@ -178,10 +178,11 @@ def test_a_first_frame_velocity_is_not_trusted():
     """Perception's first frame of an episode reads cars doing 20 m/s as nearly standing
     (measured: 2.8 against 21 m/s, median). A track born from such a detection is not reported
     until a detection with a measured velocity matches it, and its velocity starts from that
-    one; trusted, the frame-0 reading left the reported car at a third of its speed."""
+    one; trusted, the frame-0 reading left the reported car at a third of its speed. (At its
+    birth frame it is reported as provisional, its velocity a placeholder: see the next test.)"""
     first = Detection(0.0, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
     second = _det(2.0, 0.0, vx=20.0)
-    tracker = Tracker()
+    tracker = Tracker(TrackerConfig(report_first_frame=False))
     state, _ = tracker.step(TrackerState(), [first], 0.1)
     assert Tracker.reported(state) == () and not state.tracks[0].velocity_known
     state, _ = tracker.step(state, [second], 0.1)
@@ -206,6 +207,26 @@ def test_a_first_frame_velocity_is_not_trusted():
     trusted = dataclasses.replace(first, vx=2.8, velocity_known=True)
     state, _ = tracker.step(tracker.step(TrackerState(), [trusted], 0.1)[0], [second], 0.1)
     assert Tracker.reported(state)[0].velocity[0] < 10.0
+
+
+def test_first_frame_births_are_reported_for_that_frame_only():
+    """With report_first_frame (the default) a birth without a measured velocity is reported
+    at its birth frame, provisional, its velocity the 0 placeholder (the full stack gives it the
+    ego's motion); the next frame it is confirmed from a measured detection, or, unmatched,
+    no longer reported. A birth with a measured velocity waits for min_hits as before."""
+    tracker = Tracker()
+    first = Detection(0.0, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
+    state, _ = tracker.step(TrackerState(), [first], 0.1)
+    (track,) = Tracker.reported(state)
+    assert track.provisional and not track.confirmed and not track.velocity_known
+    np.testing.assert_allclose(track.velocity, [0.0, 0.0])
+    confirmed, _ = tracker.step(state, [_det(2.0, 0.0, vx=20.0)], 0.1)
+    (track,) = Tracker.reported(confirmed)
+    assert track.confirmed and not track.provisional and track.velocity[0] == pytest.approx(20.0)
+    missed, _ = tracker.step(state, [], 0.1)
+    assert Tracker.reported(missed) == () and len(missed.tracks) == 1  # coasting, not reported
+    measured, _ = tracker.step(TrackerState(), [_det(0.0, 0.0, vx=20.0)], 0.1)
+    assert Tracker.reported(measured) == () and not measured.tracks[0].provisional
 
 
 def test_a_first_frame_yaw_is_not_smoothed_into_the_track():
