@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.convert import LANE_FORECAST_MIN_SPEED_MPS, lane_following_forecast
 from planner.types import Forecast, Obstacle
 from pipeline.stacks import FORECAST_SOURCES, PlannerAgent, StackConfig
-from pipeline.tracker import Detection, Track, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
+from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
 from sims.runner import EpisodeInfo
 from sims.types import Observation
 
@@ -39,9 +39,15 @@ def ego_to_world_xy(pose, xy: np.ndarray) -> np.ndarray:
 
 
 def detections_to_world(dets, ego) -> list[Detection]:
-    """Perception output (ego frame) as tracker detections in the world frame. Detections whose
+    """Perception output (ego frame) as tracker detections in the world frame; ego: the pose
+    (x, y [m], heading [rad]) and speed [m/s] the boxes are relative to. Detections whose
     velocities were not measured (`Detections.velocities_measured`: an episode's first frame)
-    carry velocity_known=False and no motion modes (those are built on the velocity)."""
+    carry velocity_known=False, no motion modes (those are built on the velocity), and as vx, vy
+    and yaw a prior, not the detector's reading: the ego's velocity and heading, zero relative
+    motion, the neutral guess for the traffic around the ego. (The first frame's velocities are
+    near 0 where the cars drive 20 m/s, its yaws 1.5-2.5 rad off on highway-dense; the tracker
+    predicts the next frame's match from the prior, and the planner sees a provisional track
+    with it, `TrackerConfig.report_first_frame`.)"""
     out = []
     if len(dets) == 0:
         return out
@@ -50,12 +56,15 @@ def detections_to_world(dets, ego) -> list[Detection]:
     centres = ego_to_world_xy(ego, dets.boxes[:, :2])
     trajs = ego_to_world_xy(ego, dets.trajectories) if dets.trajectories.size and measured else None
     for k, b in enumerate(dets.boxes):
-        vx, vy = (c * b[7] - s * b[8], s * b[7] + c * b[8]) if measured else (0.0, 0.0)
+        if measured:
+            vx, vy, yaw = c * b[7] - s * b[8], s * b[7] + c * b[8], b[6] + ego.heading
+        else:
+            vx, vy, yaw = ego.speed * c, ego.speed * s, ego.heading
         out.append(
             Detection(
                 x=float(centres[k, 0]),
                 y=float(centres[k, 1]),
-                yaw=float(b[6] + ego.heading),
+                yaw=float(yaw),
                 length=float(b[3]),
                 width=float(b[4]),
                 vx=float(vx),
@@ -160,7 +169,8 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
     deviations when that is faster), with `probability`; its other modes keep their ratios in
     the rest, and their indices (the new mode comes last, so the MPC's slots keep their keys).
     A track whose speed plus two standard deviations is below standing_mps [m/s] is trusted to
-    stand and gets none; so does a track with a non-finite state.
+    stand and gets none; so does a track with a non-finite state. A track without a known
+    velocity (provisional: an episode's first frame) gets the mode at speed_fraction x the limit.
 
     Why: a crossing car's track is poor exactly where the yield check needs it. Replaying
     `full`'s junction crashes (intersection-right seeds 136 and 139), the car that hit the ego
@@ -193,8 +203,11 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
             continue
         speed = float(np.hypot(*tr.velocity))
         speed_std = float(np.sqrt(max(tr.covariance[2, 2], tr.covariance[3, 3])))
-        upper = speed + 2.0 * speed_std
-        if upper < standing_mps:
+        # A provisional track's velocity is a prior with a 30 m/s spread, no measurement:
+        # nothing says it stands, and its spread would make the mode sweep the lane at 60 m/s
+        # and more (found in review); it gets the lane's speed.
+        upper = speed + 2.0 * speed_std if tr.velocity_known else 0.0
+        if tr.velocity_known and upper < standing_mps:
             out.append(ob)
             continue
         if tr.velocity_known and speed > 2.0 * speed_std and speed >= LANE_FORECAST_MIN_SPEED_MPS:
@@ -222,15 +235,6 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
         kept = tuple(dataclasses.replace(fc, probability=fc.probability * (1.0 - probability)) for fc in ob.forecasts)
         out.append(dataclasses.replace(ob, forecasts=kept + (mode,)))
     return tuple(out)
-
-
-def moving_with_ego(track: Track, ego) -> Track:
-    """A provisional track (TrackerConfig.report_first_frame: an episode's first frame, no
-    velocity or yaw measured) as the planner sees it: moving with the ego's velocity and heading,
-    zero relative motion. The tracker's own state keeps its placeholder and restarts from the
-    next measured detection."""
-    velocity = ego.speed * np.array([np.cos(ego.heading), np.sin(ego.heading)])
-    return dataclasses.replace(track, state=np.concatenate([track.state[:2], velocity]), yaw=float(ego.heading))
 
 
 def pose_history(obs: Observation, feedback: bool, min_history: int = 3) -> list[tuple[float, float, float]]:
@@ -299,8 +303,7 @@ class FullStackAgent(PlannerAgent):
         events.extend(f"tracker:{e}" for e in report.events if e != "no_detections" or dets is not None)
         run = self.config.run
         steps = int(round(run.forecast_horizon_s / obs.dt_s))
-        tracks = [t if t.velocity_known else moving_with_ego(t, obs.ego)
-                  for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
+        tracks = [t for t in Tracker.reported(self.tracker_state) if np.hypot(*(t.position - obs.ego.position)) <= run.obstacle_range_m]
         obstacles = tracks_to_obstacles(tracks, steps, obs.dt_s, pc.max_forecast_modes, pc.min_mode_probability,
                                         forecast_source=pc.forecast_source,
                                         inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m),

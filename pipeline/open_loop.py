@@ -62,8 +62,8 @@ def velocity_errors(errors: list[float], crossing: list[bool], hits: list[int] |
 
 
 class _Pose:
-    def __init__(self, x, y, heading):
-        self.x, self.y, self.heading = float(x), float(y), float(heading)
+    def __init__(self, x, y, heading, speed):
+        self.x, self.y, self.heading, self.speed = float(x), float(y), float(heading), float(speed)
 
 
 def replay_frames(episode, max_frames: int | None = None):
@@ -117,7 +117,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
             if not feedback:  # the feedback ablation: a fixed partition (see perception.evaluate)
                 poses = fixed_partition_like(poses)
             dets = perception.step(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses, float(chunk["timestamp"][k]))
-            ego = _Pose(x, y, h)
+            ego = _Pose(x, y, h, chunk["ego_pose"][k][3])
             state, _ = tracker.step(state, detections_to_world(dets, ego), 0.1)
             tracks = Tracker.reported(state)
             # Ground truth in the ego frame -> world, within range.

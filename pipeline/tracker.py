@@ -30,7 +30,8 @@ class Detection:
     """One detected object in the world frame: centre x, y [m], yaw [rad], length, width [m],
     velocity vx, vy [m/s], score in [0, 1]; forecasts (K, T, 2) world positions at +0.1..+T*0.1 s
     with mode probabilities (K,), or None; velocity_known: False when vx, vy are no measurement
-    (perception's first frame of an episode, `perception.inference.Detections`)."""
+    (perception's first frame of an episode, `perception.inference.Detections`): vx, vy and yaw
+    are then the caller's prior (the full stack's: the ego's motion), not a reading."""
 
     x: float
     y: float
@@ -61,14 +62,14 @@ class Track:
     forecast_origin (4,): that detection's [x, y, vx, vy] world [m, m/s], where its forecasts
     start and the velocity their constant-velocity part was built on (None with no forecasts);
     velocity_known: False while the track was only matched to detections without a measured
-    velocity (its velocity is then a placeholder 0: the track is not confirmed, and at its first
+    velocity (its velocity is then the birth detection's prior: the track is not confirmed, and at its first
     match with a measured velocity its state and yaw restart from that detection, as at a birth);
     yaw_disagreements: consecutive matched detections whose yaw was turned by pi against the
     track's own yaw (TrackerConfig.yaw_flip_correction; a track whose yaw was the flipped one
     gives way after YAW_FLIP_PERSISTENCE of them); provisional: reported although not confirmed,
     for its birth frame only -- born from a detection without a measured velocity
-    (TrackerConfig.report_first_frame), so its velocity and yaw are no estimate and whoever reads
-    it supplies a prior (the full stack: the ego's motion, `pipeline.full_stack`)."""
+    (TrackerConfig.report_first_frame), so its velocity and yaw are that detection's prior (the
+    full stack's: the ego's motion, `pipeline.full_stack.detections_to_world`), no estimate."""
 
     track_id: int
     state: np.ndarray
@@ -183,13 +184,13 @@ class TrackerConfig:
     # measured (and the yaw is poor, see the restart in step()), so no track can be confirmed
     # and the planner drove its first 0.1 s as on an empty road, while mpc-gt already reacted.
     # With report_first_frame on, such births are reported at their birth frame as provisional
-    # tracks (SORT reports every track in its first min_hits frames for the same reason); at the
-    # next frame they restart from their first measured detection as before, and are confirmed
-    # then or dropped from the report. The full stack gives them the ego's velocity and heading
-    # (zero relative motion: the neutral guess for traffic around the ego). Measured on the
-    # first-second highway-dense crashes of stop 33 (seeds 278, 283, 286, 287: the car 10 m ahead
-    # closing, and changing lanes with the ego, whose lane change started a frame after
-    # mpc-gt's): all four survive with it; the suite: README "Measured results", stop 34.
+    # tracks, with their detections' prior velocity and yaw (the full stack's: the ego's, zero
+    # relative motion); at the next frame they restart from their first measured detection as
+    # before, and are confirmed then or left out of the report. (SORT, likewise, reports its
+    # matched tracks unconfirmed during a sequence's first min_hits frames.) The highway-dense
+    # crashes in the first second at stop 33 (seeds 278, 283, 286, 287: a car 10 m ahead, closing
+    # and changing lanes with the ego, whose own lane change began a frame after mpc-gt's) all
+    # went; on the suite, README "Measured results", stop 34.
     report_first_frame: bool = True
 
     def __post_init__(self) -> None:
@@ -409,8 +410,11 @@ class Tracker:
             new_tracks.append(replace(tr, misses=tr.misses + 1, forecasts=None, forecast_probs=None, forecast_origin=None))
         born = []
         next_id = state.next_id
-        # A birth without a measured velocity: velocity 0 with an uninformative variance, so the
-        # prediction's uncertainty (a Mahalanobis gate) covers any car's first step.
+        # A birth without a measured velocity: the detection's prior velocity (the full stack's:
+        # the ego's) with an uninformative variance, so the prediction's uncertainty (a
+        # Mahalanobis gate) covers any car's first step. With a 0 prior, 7 of the 34 cars near
+        # the ego at frame 2 of 24 replayed episodes (seeds 250-252) had moved out of the 3 m
+        # gate and were born again, unseen for a frame.
         P0_unknown = P0.copy()
         P0_unknown[2, 2] = P0_unknown[3, 3] = UNKNOWN_VELOCITY_STD_MPS**2
         for j, d in enumerate(dets):
@@ -419,7 +423,7 @@ class Tracker:
             new_tracks.append(
                 Track(
                     track_id=next_id,
-                    state=np.array([d.x, d.y, d.vx, d.vy] if d.velocity_known else [d.x, d.y, 0.0, 0.0], dtype=float),
+                    state=np.array([d.x, d.y, d.vx, d.vy], dtype=float),
                     covariance=P0.copy() if d.velocity_known else P0_unknown,
                     yaw=self._detection_yaw(d),
                     length=d.length,

@@ -95,8 +95,10 @@ def test_the_first_frames_standing_car_never_reaches_the_planner():
 
     seen = planner_inputs()
     (first,) = seen[0].obstacles
-    assert first.speed == pytest.approx(seen[0].ego.speed) and seen[0].ego.speed > 20.0
-    assert first.heading == pytest.approx(seen[0].ego.heading)
+    ego = seen[0].ego
+    assert ego.speed > 20.0
+    np.testing.assert_allclose([first.vx, first.vy, first.heading],
+                               [ego.speed * np.cos(ego.heading), ego.speed * np.sin(ego.heading), ego.heading], atol=1e-9)
     (car,) = seen[1].obstacles
     assert car.speed == pytest.approx(25.0, abs=0.5)
     assert planner_inputs("tracker.report_first_frame=false")[0].obstacles == ()
@@ -121,14 +123,16 @@ def test_no_feedback_gives_a_straight_history():
 
 def test_detection_conversion_round_trip():
     class Ego:
-        x, y, heading = 10.0, 5.0, np.pi / 2  # facing +y (the right)
+        x, y, heading, speed = 10.0, 5.0, np.pi / 2, 12.0  # facing +y (the right)
 
     dets = Detections(np.array([[10.0, 0.0, 0.75, 5, 2, 1.5, 0.0, 3.0, 0.0, 0.8]]), np.zeros((1, 6, 30, 2)), np.full((1, 6), 1 / 6), 0.0)
     (d,) = detections_to_world(dets, Ego())
     assert np.allclose([d.x, d.y], [10.0, 15.0]) and np.allclose([d.vx, d.vy], [0.0, 3.0], atol=1e-9)
     assert d.velocity_known and d.forecasts is not None
     first = detections_to_world(dataclasses.replace(dets, history_frames=1), Ego())[0]  # an episode's first frame
-    assert not first.velocity_known and (first.vx, first.vy) == (0.0, 0.0) and first.forecasts is None
+    # Its velocity and yaw are a prior, the ego's motion (the detector read 3 m/s and 0 rad).
+    assert not first.velocity_known and first.forecasts is None
+    np.testing.assert_allclose([first.vx, first.vy, first.yaw], [0.0, 12.0, np.pi / 2], atol=1e-9)
     state, _ = Tracker().step(TrackerState(), [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
     state, _ = Tracker().step(state, [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
     obstacles = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2)
@@ -314,6 +318,13 @@ def test_crossing_tracks_get_a_worst_case_mode_along_their_lane():
         _track(4, 80.0, -20.0, 0.0, 0.0, 3.0),   # a parallel road: along the ego's heading
         _track(5, 50.0, -30.0, 0.0, 0.2, 3.0),   # crossing, young (velocity unknown to 3 m/s): by position
         _track(6, 50.0, -35.0, 0.0, 9.5, 1.0),   # crossing, faster than the lane's 8: 9.5 + 2
+        # crossing, provisional (an episode's first frame): the ego's 10 m/s as a prior with a
+        # 30 m/s spread, no measurement -- the lane's 8 m/s, not 10 + 2 x 30
+        dataclasses.replace(_track(7, 50.0, -40.0, 10.0, 0.0, 30.0), velocity_known=False, confirmed=False, provisional=True,
+                            forecasts=None, forecast_probs=None, forecast_origin=None),
+        # the same standing still by its prior (the ego standing): not trusted to stand
+        dataclasses.replace(_track(8, 50.0, -45.0, 0.0, 0.0, 30.0), velocity_known=False, confirmed=False, provisional=True,
+                            forecasts=None, forecast_probs=None, forecast_origin=None),
     ]
     obstacles = tracks_to_obstacles(tracks, 30, 0.1, forecast_source="anchored")
     out = crossing_worst_case_modes(obstacles, tracks, road, ego, 30, 0.1, 0.8, 1.0, 0.3)
@@ -321,7 +332,7 @@ def test_crossing_tracks_get_a_worst_case_mode_along_their_lane():
     for untouched in (2, 3, 4):
         assert by_id[untouched] is obstacles[untouched - 1]
     t = 0.1 * np.arange(1, 31)
-    for track_id, speed in ((1, 8.0), (5, 8.0), (6, 11.5)):
+    for track_id, speed in ((1, 8.0), (5, 8.0), (6, 11.5), (7, 8.0), (8, 8.0)):
         ob, before = by_id[track_id], obstacles[track_id - 1]
         assert len(ob.forecasts) == len(before.forecasts) + 1
         mode = ob.forecasts[-1]

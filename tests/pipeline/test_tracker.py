@@ -211,22 +211,27 @@ def test_a_first_frame_velocity_is_not_trusted():
 
 def test_first_frame_births_are_reported_for_that_frame_only():
     """With report_first_frame (the default) a birth without a measured velocity is reported
-    at its birth frame, provisional, its velocity the 0 placeholder (the full stack gives it the
-    ego's motion); the next frame it is confirmed from a measured detection, or, unmatched,
-    no longer reported. A birth with a measured velocity waits for min_hits as before."""
+    at its birth frame, provisional, with its detection's prior velocity and yaw (the full
+    stack's: the ego's); the next frame it is matched from where that prior puts it, and
+    confirmed from the measured detection, or, unmatched, no longer reported. A birth with a
+    measured velocity waits for min_hits as before."""
     tracker = Tracker()
-    first = Detection(0.0, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
+    first = Detection(0.0, 0.0, 0.3, 5.0, 2.0, 20.0, 0.0, 0.9, velocity_known=False)  # prior: 20 m/s, 0.3 rad
     state, _ = tracker.step(TrackerState(), [first], 0.1)
     (track,) = Tracker.reported(state)
     assert track.provisional and not track.confirmed and not track.velocity_known
-    np.testing.assert_allclose(track.velocity, [0.0, 0.0])
-    confirmed, _ = tracker.step(state, [_det(2.0, 0.0, vx=20.0)], 0.1)
+    np.testing.assert_allclose([*track.velocity, track.yaw], [20.0, 0.0, 0.3])
+    # The car drove 3.5 m: beyond the 3 m gate from where it was born, 1.5 m from the prior's 2 m.
+    confirmed, report = tracker.step(state, [_det(3.5, 0.0, vx=22.0)], 0.1)
     (track,) = Tracker.reported(confirmed)
-    assert track.confirmed and not track.provisional and track.velocity[0] == pytest.approx(20.0)
+    assert report.born == () and track.confirmed and not track.provisional
+    assert track.velocity[0] == pytest.approx(22.0) and track.yaw == pytest.approx(0.0)
     missed, _ = tracker.step(state, [], 0.1)
     assert Tracker.reported(missed) == () and len(missed.tracks) == 1  # coasting, not reported
     measured, _ = tracker.step(TrackerState(), [_det(0.0, 0.0, vx=20.0)], 0.1)
     assert Tracker.reported(measured) == () and not measured.tracks[0].provisional
+    off = Tracker(TrackerConfig(report_first_frame=False))
+    assert Tracker.reported(off.step(TrackerState(), [first], 0.1)[0]) == ()
 
 
 def test_a_first_frame_yaw_is_not_smoothed_into_the_track():
