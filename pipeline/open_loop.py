@@ -1,7 +1,9 @@
 """Open-loop tracking metrics: replay held-out recorded episodes through the perception wrapper
 (exactly as the stack runs it: one frame at a time, executed poses, cached history) and the
-tracker, then score the confirmed tracks against the ground-truth track ids (AMOTA, AMOTP, MOTA,
-IDS; objects within 50 m) and their velocities against the truth's (`velocity_errors`).
+tracker, then score the reported tracks (`Tracker.reported`: the confirmed ones, and an episode's
+first-frame provisional ones) against the ground-truth track ids (AMOTA, AMOTP, MOTA, IDS;
+objects within 50 m) and their velocities against the truth's (`velocity_errors`; not the
+provisional tracks', whose velocity is a prior).
 Appended to the `tracking` part of `egoflow open-loop`'s metrics.json.
 """
 
