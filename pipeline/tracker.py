@@ -176,7 +176,7 @@ class TrackerConfig:
     # that disagree with it (a standing car born flipped would keep that yaw for good; found in
     # review). A birth, or the first measured detection, is checked against its own measured
     # velocity by the same tests. On fresh seeds 270-289
-    # (all eight scenarios, 160 episodes, README "Measured results", stop 33) `full` with it and
+    # (all eight scenarios, 160 episodes, docs/history.md, stop 33) `full` with it and
     # stop 33's path change crashed in 18 against 21 before both (2 only now, 5 only before):
     # fewer, not significantly so (sign test p = 0.45).
     yaw_flip_correction: bool = True
