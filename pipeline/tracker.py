@@ -190,7 +190,10 @@ class TrackerConfig:
     # matched tracks unconfirmed during a sequence's first min_hits frames.) The highway-dense
     # crashes in the first second at stop 33 (seeds 278, 283, 286, 287: a car 10 m ahead, closing
     # and changing lanes with the ego, whose own lane change began a frame after mpc-gt's) all
-    # went; on the suite, README "Measured results", stop 34.
+    # went. On the suite it is no better than chance: `full` crashed 11 against 18 on seeds
+    # 270-289 (where it was designed) and 16 against 10 on the fresh seeds 290-309, 27 against 28
+    # in all (README "Measured results", stop 34). On because the planner should not drive a
+    # frame blind; the rule (keep it unless the pooled count is higher) was set before the last run.
     report_first_frame: bool = True
 
     def __post_init__(self) -> None:
