@@ -138,7 +138,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
                 nearest = np.argmin(dist, axis=1)
                 for g in np.where(dist[np.arange(len(boxes)), nearest] <= VELOCITY_MATCH_M)[0]:
                     track = hyp[nearest[g]]
-                    if not track.velocity_known:  # a provisional track: its velocity is a placeholder
+                    if not track.velocity_known:  # a provisional track: its velocity is a prior
                         continue
                     vel_errors.append(float(np.hypot(*(track.velocity - gt_v[g]))))
                     vel_hits.append(track.hits)

@@ -467,7 +467,7 @@ class Tracker:
     @staticmethod
     def reported(state: TrackerState) -> tuple[Track, ...]:
         """Confirmed and provisional tracks (what the planner sees; a provisional track's
-        velocity and yaw are placeholders, `Track.velocity_known` is False)."""
+        velocity and yaw are its birth detection's prior, `Track.velocity_known` is False)."""
         return tuple(t for t in state.tracks if t.confirmed or t.provisional)
 
 

@@ -179,7 +179,7 @@ def test_a_first_frame_velocity_is_not_trusted():
     (measured: 2.8 against 21 m/s, median). A track born from such a detection is not reported
     until a detection with a measured velocity matches it, and its velocity starts from that
     one; trusted, the frame-0 reading left the reported car at a third of its speed. (At its
-    birth frame it is reported as provisional, its velocity a placeholder: see the next test.)"""
+    birth frame it is reported as provisional, its velocity its detection's prior: see the next test.)"""
     first = Detection(0.0, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.9, velocity_known=False)
     second = _det(2.0, 0.0, vx=20.0)
     tracker = Tracker(TrackerConfig(report_first_frame=False))
@@ -203,7 +203,7 @@ def test_a_first_frame_velocity_is_not_trusted():
     measuring = Tracker(TrackerConfig(measure_velocity=True))
     state, _ = measuring.step(TrackerState(), [second], 0.1)
     state, _ = measuring.step(state, [dataclasses.replace(first, x=4.0)], 0.1)
-    assert Tracker.reported(state)[0].velocity[0] > 15.0  # its 0 m/s placeholder was not measured
+    assert Tracker.reported(state)[0].velocity[0] > 15.0  # its 0 m/s prior was not measured
     trusted = dataclasses.replace(first, vx=2.8, velocity_known=True)
     state, _ = tracker.step(tracker.step(TrackerState(), [trusted], 0.1)[0], [second], 0.1)
     assert Tracker.reported(state)[0].velocity[0] < 10.0
