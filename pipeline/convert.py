@@ -102,6 +102,69 @@ def along_lanes(road: RoadMap, lane_index, s: np.ndarray, d: np.ndarray) -> tupl
     return positions, headings
 
 
+LANE_CHANGE_MIN_LATERAL_MPS = 0.3  # [m/s] slower sideways motion (a drift, tracking noise) is left as forecast
+
+
+def settle_lane_changes(obstacles: tuple[Obstacle, ...], road: RoadMap) -> tuple[Obstacle, ...]:
+    """The obstacles with every forecast's sideways motion ended at the lane centre it moves
+    toward: the next centre (of its own lane, or of the neighbouring lane on that side where the
+    map has one) beyond where the car is now, in the direction of its sideways velocity
+    (relative to the closest lane along its heading, `RoadMap.closest_lane_along`). Forecast
+    points past that centre are moved back onto it, heading along the lane; nothing else
+    changes. Obstacles moving sideways slower than LANE_CHANGE_MIN_LATERAL_MPS, slower than
+    LANE_FORECAST_MIN_SPEED_MPS, or off the map are returned as they are. Uses the obstacle's
+    own state and the map only (no ground truth beyond what the obstacle carries).
+
+    Why: a lane change ends in a lane, but a forecast at constant velocity (in the lane's
+    Frenet frame, `mpc-gt`'s; or the perception's modes on the track's velocity, `full`'s)
+    carries the sideways motion on for the whole horizon. In a `highway-dense` crash of
+    `mpc-gt` (seed 318) a car changing from the lane two over into the one beside the ego was
+    forecast to cross the ego's lane and leave the road (4.4 m/s sideways for 3 s); the MPC
+    swerved away from that forecast, toward the lane the car really stopped in, and hit it."""
+    return tuple(_settled(ob, road) for ob in obstacles)
+
+
+def _settled(ob: Obstacle, road: RoadMap) -> Obstacle:
+    if ob.speed < LANE_FORECAST_MIN_SPEED_MPS or not ob.forecasts:
+        return ob
+    xy = np.array([ob.x, ob.y])
+    index = road.closest_lane_along(xy, ob.heading)
+    if index is None:
+        return ob
+    lane = road.lane(index)
+    s0, d0 = (float(v) for v in lane.local_coordinates(xy))
+    h0 = float(lane.heading_at(s0))
+    normal = np.array([-np.sin(h0), np.cos(h0)])  # + lateral, in highway-env's lane frame
+    d_dot = float(normal @ np.array([ob.vx, ob.vy]))
+    if abs(d_dot) < LANE_CHANGE_MIN_LATERAL_MPS:
+        return ob
+    centres = [0.0]
+    for side in (-1, 1):
+        nb = road.side_lane(index, side)
+        if nb is not None:
+            nb_lane = road.lane(nb)
+            s_nb, _ = nb_lane.local_coordinates(xy)
+            centres.append(float(lane.local_coordinates(np.asarray(nb_lane.position(s_nb, 0.0), dtype=float))[1]))
+    sign = 1.0 if d_dot > 0 else -1.0
+    ahead = [c for c in centres if sign * (c - d0) > 0.0]
+    if not ahead:
+        return ob  # moving toward the road's edge: no lane there to end in (left to the forecast)
+    target = min(ahead, key=lambda c: sign * (c - d0))
+    forecasts = []
+    for fc in ob.forecasts:
+        pts = np.array(fc.positions, dtype=float)
+        heads = np.array(fc.headings, dtype=float)
+        for k in range(pts.shape[0]):
+            s_k, d_k = (float(v) for v in lane.local_coordinates(pts[k]))
+            past = sign * (d_k - target)
+            if past > 0.0:
+                h_k = float(lane.heading_at(min(max(s_k, 0.0), lane.length)))
+                pts[k] -= past * sign * np.array([-np.sin(h_k), np.cos(h_k)])
+                heads[k] = h_k
+        forecasts.append(Forecast(pts, heads, fc.probability, fc.dt_s))
+    return Obstacle(ob.obstacle_id, ob.x, ob.y, ob.heading, ob.length, ob.width, ob.vx, ob.vy, tuple(forecasts))
+
+
 def ground_truth_obstacles(obs: Observation, range_m: float, horizon_s: float) -> tuple[Obstacle, ...]:
     """Privileged: every vehicle and static object within range_m, with lane-following
     forecasts (`lane_following_obstacle`; constant velocity off the map and for static objects)."""

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.convert import LANE_FORECAST_MIN_SPEED_MPS, lane_following_forecast
+from pipeline.convert import LANE_FORECAST_MIN_SPEED_MPS, lane_following_forecast, settle_lane_changes
 from planner.types import Forecast, Obstacle
 from pipeline.stacks import FORECAST_SOURCES, PlannerAgent, StackConfig
 from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
@@ -38,7 +38,7 @@ def ego_to_world_xy(pose, xy: np.ndarray) -> np.ndarray:
     return np.stack([pose.x + c * x - s * y, pose.y + s * x + c * y], axis=-1)
 
 
-def detections_to_world(dets, ego) -> list[Detection]:
+def detections_to_world(dets, ego, ego_prior: bool = True) -> list[Detection]:
     """Perception output (ego frame) as tracker detections in the world frame; ego: the pose
     (x, y [m], heading [rad]) and speed [m/s] the boxes are relative to. Detections whose
     velocities were not measured (`Detections.velocities_measured`: an episode's first frame)
@@ -47,7 +47,10 @@ def detections_to_world(dets, ego) -> list[Detection]:
     motion, the neutral guess for the traffic around the ego. (The first frame's velocities are
     near 0 where the cars drive 20 m/s, its yaws 1.5-2.5 rad off on highway-dense; the tracker
     predicts the next frame's match from the prior, and the planner sees a provisional track
-    with it, `TrackerConfig.report_first_frame`.)"""
+    with it, `TrackerConfig.report_first_frame`.) ego_prior False (that switch off): such
+    detections carry vx = vy = 0 and the detector's yaw instead, as before the prior existed, so
+    a run with the switch off is the code before it (the result folders written then count it
+    off, `pipeline.results.RUN_DEFAULTS_OF_OLD_RECORDS`)."""
     out = []
     if len(dets) == 0:
         return out
@@ -58,6 +61,8 @@ def detections_to_world(dets, ego) -> list[Detection]:
     for k, b in enumerate(dets.boxes):
         if measured:
             vx, vy, yaw = c * b[7] - s * b[8], s * b[7] + c * b[8], b[6] + ego.heading
+        elif not ego_prior:
+            vx, vy, yaw = 0.0, 0.0, b[6] + ego.heading
         else:
             vx, vy, yaw = ego.speed * c, ego.speed * s, ego.heading
         out.append(
@@ -295,7 +300,7 @@ class FullStackAgent(PlannerAgent):
             events.append(f"perception_skipped:{str(exc).splitlines()[0][:80]}")
         t1 = time.perf_counter()
         latency["perception"] = 1e3 * (t1 - t0)
-        detections = detections_to_world(dets, obs.ego) if dets is not None else []
+        detections = detections_to_world(dets, obs.ego, self.tracker.config.report_first_frame) if dets is not None else []
         pc = self.config.perception
         if pc.lane_snap_m > 0 and detections:
             detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m, self.tracker.config.score_threshold)
@@ -308,6 +313,8 @@ class FullStackAgent(PlannerAgent):
                                         forecast_source=pc.forecast_source,
                                         inflation_m=(pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m),
                                         road=obs.road)
+        if run.settle_lane_changes and obs.road is not None:
+            obstacles = settle_lane_changes(obstacles, obs.road)
         if pc.crossing_worst_case:
             obstacles = crossing_worst_case_modes(obstacles, tracks, obs.road, obs.ego, steps, obs.dt_s,
                                                   pc.crossing_speed_fraction, pc.crossing_standing_mps, pc.crossing_mode_probability)

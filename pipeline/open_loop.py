@@ -120,7 +120,7 @@ def tracking_metrics(checkpoint: Path, data_dir: Path, split: str = "val", threa
                 poses = fixed_partition_like(poses)
             dets = perception.step(chunk["images"][k], chunk["intrinsics"][k], chunk["extrinsics"][k], poses, float(chunk["timestamp"][k]))
             ego = _Pose(x, y, h, chunk["ego_pose"][k][3])
-            state, _ = tracker.step(state, detections_to_world(dets, ego), 0.1)
+            state, _ = tracker.step(state, detections_to_world(dets, ego, tracker.config.report_first_frame), 0.1)
             tracks = Tracker.reported(state)
             # Ground truth in the ego frame -> world, within range.
             mask = chunk["box_mask"][k]

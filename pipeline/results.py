@@ -31,8 +31,9 @@ class ResultsError(ValueError):
 # keys belong here: a key whose default changed since is not one. The camera section is the rig's
 # own table, which datasets and checkpoints use too (before `supersample` every rig cast one ray
 # per pixel).
-RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS,
-                               "tracker": {"yaw_flip_correction": False, "report_first_frame": False}}
+RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "settle_lane_changes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS,
+                               "tracker": {"yaw_flip_correction": False, "report_first_frame": False},
+                               "mpc": {"hold_lane_change": False}}
 
 
 def normalised_run_config(config: dict | None) -> dict | None:

@@ -18,7 +18,7 @@ from planner.idm import IdmConfig, IdmPlanner
 from planner.config import MpcConfig, SmootherConfig
 from planner.smoothing import SmoothingStatus, TrajectorySmoother
 from planner.types import YIELD_MIN_MODE_PROBABILITY, Planner, PlanStatus, Trajectory
-from pipeline.convert import ground_truth_obstacles, planning_input
+from pipeline.convert import ground_truth_obstacles, planning_input, settle_lane_changes
 from pipeline.tracker import TrackerConfig
 from sims.camera import CameraRigConfig
 from sims.runner import EpisodeInfo
@@ -41,6 +41,10 @@ class RunConfig:
     # reference. On, it has the planning aid `full` has at junctions, so that a comparison of
     # the two measures the perception alone (issue 6's "the perception's cost").
     ground_truth_crossing_modes: bool = False
+    # Every stack's obstacle forecasts end a sideways motion at the lane centre it moves toward
+    # (pipeline.convert.settle_lane_changes): a lane change ends in a lane, where a forecast at
+    # constant sideways velocity carried it across the next lane and off the road.
+    settle_lane_changes: bool = True
 
     def __post_init__(self) -> None:
         for name in ("obstacle_range_m", "forecast_horizon_s", "path_ahead_m"):
@@ -237,6 +241,8 @@ class PlannerAgent:
         with perception + tracking (and records their latency and faults)."""
         run = self.config.run
         obstacles = ground_truth_obstacles(obs, run.obstacle_range_m, run.forecast_horizon_s)
+        if run.settle_lane_changes and obs.road is not None:
+            obstacles = settle_lane_changes(obstacles, obs.road)
         if run.ground_truth_crossing_modes and not isinstance(self.planner, IdmPlanner) and obs.road is not None:
             obstacles = ground_truth_crossing_modes(obstacles, obs, self.config)
         return obstacles

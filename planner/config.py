@@ -199,7 +199,9 @@ class MpcConfig:
     solver, and weights: cost term -> weight (every name must be registered in
     planner.costs.COST_TERMS; a term left out has weight 0). stop_before_collision: a plan
     whose own boxes overlap an obstacle's likely forecast box is replaced by a stopping plan
-    where one clears every such box (planner.mpc.MpcPlanner._avoid_planned_collision)."""
+    where one clears every such box (planner.mpc.MpcPlanner._avoid_planned_collision).
+    hold_lane_change: before that, such a lane-change plan gives way to the current lane's plan
+    where that one clears every such box (planner.mpc.MpcPlanner._hold_lane_change)."""
 
     horizon_s: float = 3.0
     dt_s: float = 0.1
@@ -208,6 +210,7 @@ class MpcConfig:
     brake_decel_mps2: float = 4.0
     max_shifted_fallbacks: int = 5
     stop_before_collision: bool = True
+    hold_lane_change: bool = True
     limits: MpcLimits = field(default_factory=MpcLimits)
     clearance: ClearanceConfig = field(default_factory=ClearanceConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -222,6 +225,8 @@ class MpcConfig:
                "max_shifted_fallbacks", f"must be an int >= 0; got {self.max_shifted_fallbacks!r}")
         _check(isinstance(self.stop_before_collision, bool), "stop_before_collision",
                f"must be true or false; got {self.stop_before_collision!r}")
+        _check(isinstance(self.hold_lane_change, bool), "hold_lane_change",
+               f"must be true or false; got {self.hold_lane_change!r}")
         _check(isinstance(self.weights, Mapping), "weights", "must be a table of term = weight")
         validate_weights(dict(self.weights))
         # Freeze a private copy: a caller mutating its dict must not change this config.

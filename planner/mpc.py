@@ -1078,6 +1078,7 @@ class MpcPlanner:
             self.last_first_solve_ms = outcome.solve_time_ms
             outcome = self._escape(data, outcome)
             data, outcome = self._hold_turn_limit(data, outcome)
+            data, outcome = self._hold_lane_change(inp_clean, data, outcome)
             outcome = self._avoid_planned_collision(data, outcome)
             self.last_problem = data
         except Exception as exc:  # numerical trouble in CasADi/OSQP must become a fallback
@@ -1167,6 +1168,43 @@ class MpcPlanner:
     def _obstacle_slack(self, w: np.ndarray) -> float:
         """The plan's deepest normalised keep-out intrusion (0: clear of every keep-out)."""
         return float(np.max(w[self.nlp.iso: self.nlp.ise], initial=0.0))
+
+    def _hold_lane_change(self, inp: PlanningInput, data: ProblemData, outcome: SolveOutcome) -> tuple[ProblemData, SolveOutcome]:
+        """A lane-change plan (the reference is not the current lane) whose own boxes overlap an
+        obstacle's likely forecast box (`_planned_hit`) is solved again with the current lane as
+        the reference, from a guess that tracks it, and that plan goes through
+        `_avoid_planned_collision` on its own problem (a stop in the current lane where it still
+        hits something). The current lane's plan is kept instead where it clears every likely
+        box, or where it hits later than the lane change's (the lane change waits: the next
+        frame plans it again). Returns the problem the kept plan solves and its outcome (solve
+        time: all solves).
+
+        Why: the only other way out, `_avoid_planned_collision` on the lane change's problem,
+        brakes along the lane change's own path, which runs through the car beside the ego. In
+        an `exit` crash of `full` (seed 289, stop 33) the car was tracked within 0.5 m, the
+        route's lane change drove into it, and no stopping plan cleared it; in a `highway-dense`
+        crash (`full`, seed 317, this code's predecessor) a right-change command came with a car
+        2.8 m ahead in the target lane, and the ego steered into it. Only frames whose
+        lane-change plan hits something pay the extra solves (and the problem build)."""
+        changing = inp.reference is not inp.current_lane and not np.array_equal(inp.reference.points, inp.current_lane.points)
+        if not (outcome.ok and self.config.hold_lane_change and changing):
+            return data, outcome
+        hit = self._planned_hit(self.nlp.unpack(outcome.w)[0], data)
+        if hit is None:
+            return data, outcome
+        nlp = self.nlp
+        keep = build_problem(nlp, dataclasses.replace(inp, reference=inp.current_lane), inp.current_lane)
+        cand = self._solve(keep, nlp.project(nlp.tracking_guess(keep), keep), None)
+        cand = self._avoid_planned_collision(keep, cand)
+        spent = outcome.solve_time_ms + cand.solve_time_ms
+        keep_hit = self._planned_hit(nlp.unpack(cand.w)[0], keep) if cand.ok else None
+        what = f"its plan hits obstacle {hit[0]} at {hit[1] * self.config.dt_s:.1f} s"
+        if cand.ok and (keep_hit is None or keep_hit[1] > hit[1]):
+            later = "clears" if keep_hit is None else f"hits obstacle {keep_hit[0]} later, at {keep_hit[1] * self.config.dt_s:.1f} s"
+            note = f"lane change held: {what}, the current lane's {later}"
+            return keep, dataclasses.replace(cand, reason="; ".join(r for r in (cand.reason, note) if r), solve_time_ms=spent)
+        note = f"lane change plan hits obstacle {hit[0]}; the current lane's plan is no better"
+        return data, dataclasses.replace(outcome, reason="; ".join(r for r in (outcome.reason, note) if r), solve_time_ms=spent)
 
     def _avoid_planned_collision(self, data: ProblemData, outcome: SolveOutcome) -> SolveOutcome:
         """A plan whose own boxes overlap an obstacle's likely forecast box (plain boxes, no

@@ -6,7 +6,7 @@ import numpy as np
 from highway_env.road.lane import CircularLane
 from highway_env.road.road import RoadNetwork
 
-from pipeline.convert import constant_velocity_obstacle, lane_following_obstacle
+from pipeline.convert import constant_velocity_obstacle, lane_following_obstacle, settle_lane_changes
 from sims.roads import RoadMap
 from sims.types import VehicleState
 
@@ -209,3 +209,31 @@ def test_the_current_lanes_path_never_runs_into_the_routes_lanes_behind_the_ego(
     assert road.sample_path(("b", "c", 1), road.route_after("c", route), ego.position, 10.0, 100.0).lanes[:2] == (("b", "c", 1), ("c", "d", 0))
     behind = road.sample_path(("b", "c", 1), (("a", "b", 0), ("c", "d", 1)), ego.position, 10.0, 100.0, continuous=True)
     assert behind.lanes == (("b", "c", 1), ("c", "d", 1))
+
+
+def test_a_lane_change_forecast_ends_at_the_next_lane_centre():
+    """Three lanes (centres y = 0, 4, 8). A car at y = 7 moving left at 4 m/s (from lane 2 into
+    lane 1) is forecast, at constant velocity, through lane 1 and lane 0 and off the road; settled,
+    its forecast stops at y = 4 and heads along the lane, and the points before are unchanged.
+    A car drifting slower than the threshold, one moving toward the road's edge with no lane
+    there, and a standing car keep their forecasts."""
+    road = RoadMap(RoadNetwork.straight_road_network(lanes=3, length=1000.0))
+    heading = np.arctan2(-4.0, 20.0)
+    changing = _car(100.0, 7.0, heading, float(np.hypot(20.0, 4.0)), ("0", "1", 2))
+    raw = lane_following_obstacle(changing, road, 3.0, 0.1)
+    assert raw.forecasts[0].positions[-1, 1] < -4.0  # the defect: off the road on the left
+    (settled,) = settle_lane_changes((raw,), road)
+    y = settled.forecasts[0].positions[:, 1]
+    np.testing.assert_allclose(y, np.maximum(raw.forecasts[0].positions[:, 1], 4.0), atol=1e-9)
+    np.testing.assert_allclose(settled.forecasts[0].positions[:, 0], raw.forecasts[0].positions[:, 0], atol=1e-9)
+    past = raw.forecasts[0].positions[:, 1] < 4.0
+    assert past.sum() > 10 and np.allclose(settled.forecasts[0].headings[past], 0.0)
+    assert (settled.x, settled.y, settled.vx, settled.vy) == (raw.x, raw.y, raw.vx, raw.vy)
+    # Mid-change, already nearer lane 1's centre (y = 5, lane 1 from the map's view): still y = 4.
+    (mid,) = settle_lane_changes((lane_following_obstacle(_car(100.0, 5.0, heading, 20.4, ("0", "1", 1)), road, 3.0, 0.1),), road)
+    assert np.min(mid.forecasts[0].positions[:, 1]) == 4.0
+    for car in (_car(100.0, 4.0, np.arctan2(0.2, 20.0), 20.0, ("0", "1", 1)),  # a 0.2 m/s drift
+                _car(100.0, -0.3, np.arctan2(-2.0, 20.0), 20.1, ("0", "1", 0)),  # left of lane 0's centre, moving left: no lane there
+                _car(100.0, 4.0, 0.0, 0.0, ("0", "1", 1))):  # standing
+        ob = lane_following_obstacle(car, road, 3.0, 0.1)
+        assert settle_lane_changes((ob,), road)[0] is ob

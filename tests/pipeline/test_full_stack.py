@@ -133,6 +133,13 @@ def test_detection_conversion_round_trip():
     # Its velocity and yaw are a prior, the ego's motion (the detector read 3 m/s and 0 rad).
     assert not first.velocity_known and first.forecasts is None
     np.testing.assert_allclose([first.vx, first.vy, first.yaw], [0.0, 12.0, np.pi / 2], atol=1e-9)
+    # With tracker.report_first_frame off the prior is off too: zeros and the detector's yaw,
+    # the code before the prior existed (what old result folders ran).
+    turned = dets.boxes.copy()
+    turned[0, 6] = 0.4  # the detector's (relative) yaw
+    bare = detections_to_world(dataclasses.replace(dets, boxes=turned, history_frames=1), Ego(), ego_prior=False)[0]
+    assert not bare.velocity_known
+    np.testing.assert_allclose([bare.vx, bare.vy, bare.yaw], [0.0, 0.0, np.pi / 2 + 0.4], atol=1e-9)
     state, _ = Tracker().step(TrackerState(), [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
     state, _ = Tracker().step(state, [d, Detection(50, 50, 0, 5, 2, 0, 0, 0.9)], 0.1)
     obstacles = tracks_to_obstacles(Tracker.reported(state), 30, 0.1, max_modes=2)

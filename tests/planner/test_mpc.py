@@ -542,3 +542,36 @@ def test_an_empty_forecast_falls_back_to_constant_velocity_in_the_yield_check(sq
     sqp_planner.reset()
     res = sqp_planner.plan(_inp(EgoState(0.0, 4.0, 0.0, 10.0), [empty]))
     assert res.status is PlanStatus.OK, res.stats.reason
+
+
+def test_a_lane_change_through_a_car_alongside_gives_way_to_the_current_lane():
+    """Two lanes, 15 m/s, a car alongside in the target lane at the same speed. A lane-change
+    plan that drives through it (here the lane change's own tracking guess, which ignores
+    obstacles, as the soft keep-outs let a solved plan do: `exit`, `full`, seed 289 at stop 33)
+    is replaced by the current lane's plan, which clears the car; the reason says so. With the
+    switch off, or for a plan on the current lane already, nothing changes."""
+    from planner.mpc import SolveOutcome, build_problem
+
+    lanes = straight_lanes(2)
+    car = constant_velocity_obstacle(7, 0.0, 4.0, 15.0)
+    inp = lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (car,), lanes, CommandKind.CHANGE_RIGHT)
+    planner = _planner()
+    nlp = planner.nlp
+    data = build_problem(nlp, inp, inp.reference)
+    through = SolveOutcome(True, nlp.project(nlp.tracking_guess(data), data), solve_time_ms=1.0)
+    hit = planner._planned_hit(nlp.unpack(through.w)[0], data)
+    assert hit is not None and hit[0] == 7  # the premise: this plan hits the car
+    kept_data, kept = planner._hold_lane_change(inp, data, through)
+    assert kept.ok and kept is not through and kept_data is not data
+    X = nlp.unpack(kept.w)[0]
+    assert planner._planned_hit(X, kept_data) is None and np.max(np.abs(X[:, 1])) < 1.0  # stays in lane 0
+    assert "lane change held: its plan hits obstacle 7" in kept.reason and kept.solve_time_ms > 1.0
+    off = _planner(hold_lane_change=False)
+    assert off._hold_lane_change(inp, data, through) == (data, through)
+    keep_inp = lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (car,), lanes, CommandKind.KEEP_LANE)
+    assert planner._hold_lane_change(keep_inp, data, through) == (data, through)
+
+
+def test_hold_lane_change_must_be_a_bool():
+    with pytest.raises(ValueError, match="hold_lane_change"):
+        MpcConfig(hold_lane_change="yes")
