@@ -112,7 +112,9 @@ def settle_lane_changes(obstacles: tuple[Obstacle, ...], road: RoadMap) -> tuple
     (relative to the closest lane along its heading, `RoadMap.closest_lane_along`). Forecast
     points past that centre are moved back onto it, heading along the lane; nothing else
     changes. Obstacles moving sideways slower than LANE_CHANGE_MIN_LATERAL_MPS, slower than
-    LANE_FORECAST_MIN_SPEED_MPS, or off the map are returned as they are. Uses the obstacle's
+    LANE_FORECAST_MIN_SPEED_MPS, off the map, or on a one-lane road (no lane to change into: at
+    the junctions a car moving sideways off its lane is turning, and the closest lane may be the
+    straight one) are returned as they are. Uses the obstacle's
     own state and the map only (no ground truth beyond what the obstacle carries).
 
     Why: a lane change ends in a lane, but a forecast at constant velocity (in the lane's
@@ -138,9 +140,11 @@ def _settled(ob: Obstacle, road: RoadMap) -> Obstacle:
     d_dot = float(normal @ np.array([ob.vx, ob.vy]))
     if abs(d_dot) < LANE_CHANGE_MIN_LATERAL_MPS:
         return ob
+    neighbours = [(side, road.side_lane(index, side)) for side in (-1, 1)]
+    if all(nb is None for _, nb in neighbours):
+        return ob  # a one-lane road (a junction's, a roundabout's entry): no lane change, maybe a turn
     centres = [0.0]
-    for side in (-1, 1):
-        nb = road.side_lane(index, side)
+    for side, nb in neighbours:
         if nb is not None:
             nb_lane = road.lane(nb)
             s_nb, _ = nb_lane.local_coordinates(xy)

@@ -237,3 +237,8 @@ def test_a_lane_change_forecast_ends_at_the_next_lane_centre():
                 _car(100.0, 4.0, 0.0, 0.0, ("0", "1", 1))):  # standing
         ob = lane_following_obstacle(car, road, 3.0, 0.1)
         assert settle_lane_changes((ob,), road)[0] is ob
+    # On a one-lane road a car moving sideways is turning, not changing lanes: left alone.
+    one_lane = RoadMap(RoadNetwork.straight_road_network(lanes=1, length=1000.0))
+    turning = lane_following_obstacle(_car(100.0, -0.5, np.arctan2(2.0, 10.0), 10.2, ("0", "1", 0)), one_lane, 3.0, 0.1)
+    assert turning.forecasts[0].positions[-1, 1] > 0.5
+    assert settle_lane_changes((turning,), one_lane)[0] is turning
