@@ -154,19 +154,43 @@ def _settled(ob: Obstacle, road: RoadMap) -> Obstacle:
     if not ahead:
         return ob  # moving toward the road's edge: no lane there to end in (left to the forecast)
     target = min(ahead, key=lambda c: sign * (c - d0))
+    chain = _lane_chain(road, index, s0 + max(float(np.hypot(p[0] - xy[0], p[1] - xy[1])) for fc in ob.forecasts for p in fc.positions[-1:]))
     forecasts = []
     for fc in ob.forecasts:
         pts = np.array(fc.positions, dtype=float)
         heads = np.array(fc.headings, dtype=float)
         for k in range(pts.shape[0]):
-            s_k, d_k = (float(v) for v in lane.local_coordinates(pts[k]))
+            # Each point in the frame of the lane of the chain it lies on (a ring segment is
+            # 15-20 m long, a 3 s forecast 25-50 m: measured on the first lane alone, points
+            # past its end were moved off the ring, their headings up to 90 degrees off, found
+            # in review); the target offset carries over (the next segment's lanes run parallel).
+            for ln in chain:
+                s_k, d_k = (float(v) for v in ln.local_coordinates(pts[k]))
+                if -0.5 <= s_k <= ln.length + 0.5:
+                    break
+            else:
+                continue  # off the chain (the map ends): left as forecast
             past = sign * (d_k - target)
             if past > 0.0:
-                h_k = float(lane.heading_at(min(max(s_k, 0.0), lane.length)))
+                h_k = float(ln.heading_at(min(max(s_k, 0.0), ln.length)))
                 pts[k] -= past * sign * np.array([-np.sin(h_k), np.cos(h_k)])
                 heads[k] = h_k
         forecasts.append(Forecast(pts, heads, fc.probability, fc.dt_s))
     return Obstacle(ob.obstacle_id, ob.x, ob.y, ob.heading, ob.length, ob.width, ob.vx, ob.vy, tuple(forecasts))
+
+
+def _lane_chain(road: RoadMap, index, s_max: float) -> list:
+    """The lane `index` and the straightest lanes after it (`RoadMap.next_lane`, as
+    `along_lanes` follows them) until s_max [m] from its start is covered, or the map ends."""
+    chain = [road.lane(index)]
+    total = chain[0].length
+    while total < s_max and len(chain) < 20:
+        index = road.next_lane(index)
+        if index is None or not road.has_lane(index):
+            break
+        chain.append(road.lane(index))
+        total += chain[-1].length
+    return chain
 
 
 def ground_truth_obstacles(obs: Observation, range_m: float, horizon_s: float) -> tuple[Obstacle, ...]:

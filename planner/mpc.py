@@ -1173,11 +1173,11 @@ class MpcPlanner:
         """A lane-change plan (the reference is not the current lane) whose own boxes overlap an
         obstacle's likely forecast box (`_planned_hit`) is solved again with the current lane as
         the reference, from a guess that tracks it, and that plan goes through
-        `_avoid_planned_collision` on its own problem (a stop in the current lane where it still
-        hits something). The current lane's plan is kept instead where it clears every likely
-        box, or where it hits later than the lane change's (the lane change waits: the next
-        frame plans it again). Returns the problem the kept plan solves and its outcome (solve
-        time: all solves).
+        `_avoid_planned_collision` on its own problem (replaced by a stop in the current lane
+        where it hits something and such a stop clears). The current lane's plan is kept instead
+        where it clears every likely box (the lane change waits: the next frame plans it again);
+        else the lane change's plan goes on to `_avoid_planned_collision`. Returns the problem
+        the kept plan solves and its outcome (solve time: all solves).
 
         Why: the only other way out, `_avoid_planned_collision` on the lane change's problem,
         brakes along the lane change's own path, which runs through the car beside the ego. In
@@ -1197,13 +1197,13 @@ class MpcPlanner:
         cand = self._solve(keep, nlp.project(nlp.tracking_guess(keep), keep), None)
         cand = self._avoid_planned_collision(keep, cand)
         spent = outcome.solve_time_ms + cand.solve_time_ms
-        keep_hit = self._planned_hit(nlp.unpack(cand.w)[0], keep) if cand.ok else None
-        what = f"its plan hits obstacle {hit[0]} at {hit[1] * self.config.dt_s:.1f} s"
-        if cand.ok and (keep_hit is None or keep_hit[1] > hit[1]):
-            later = "clears" if keep_hit is None else f"hits obstacle {keep_hit[0]} later, at {keep_hit[1] * self.config.dt_s:.1f} s"
-            note = f"lane change held: {what}, the current lane's {later}"
+        if cand.ok and self._planned_hit(nlp.unpack(cand.w)[0], keep) is None:
+            note = f"lane change held: its plan hits obstacle {hit[0]} at {hit[1] * self.config.dt_s:.1f} s, the current lane's clears"
             return keep, dataclasses.replace(cand, reason="; ".join(r for r in (cand.reason, note) if r), solve_time_ms=spent)
-        note = f"lane change plan hits obstacle {hit[0]}; the current lane's plan is no better"
+        # Not "whichever hits later": a current-lane plan that hits a standing car ahead later
+        # than the lane change hits the car beside would drive through the standing car (review
+        # probe); the lane change's own stop is tried next (`_avoid_planned_collision`).
+        note = f"lane change plan hits obstacle {hit[0]}; the current lane's plan does not clear either"
         return data, dataclasses.replace(outcome, reason="; ".join(r for r in (outcome.reason, note) if r), solve_time_ms=spent)
 
     def _avoid_planned_collision(self, data: ProblemData, outcome: SolveOutcome) -> SolveOutcome:

@@ -242,3 +242,40 @@ def test_a_lane_change_forecast_ends_at_the_next_lane_centre():
     turning = lane_following_obstacle(_car(100.0, -0.5, np.arctan2(2.0, 10.0), 10.2, ("0", "1", 0)), one_lane, 3.0, 0.1)
     assert turning.forecasts[0].positions[-1, 1] > 0.5
     assert settle_lane_changes((turning,), one_lane)[0] is turning
+
+
+def _two_lane_ring() -> RoadMap:
+    """A two-lane ring (radii 20 and 24 m) of four quarter arcs a -> b -> c -> d -> a, each 31-38 m long."""
+    net = RoadNetwork()
+    nodes = ["a", "b", "c", "d"]
+    for k in range(4):
+        for radius in (20.0, 24.0):
+            net.add_lane(nodes[k], nodes[(k + 1) % 4], CircularLane([0.0, 0.0], radius, k * np.pi / 2, (k + 1) * np.pi / 2, clockwise=True))
+    return RoadMap(net)
+
+
+def test_a_lane_change_on_a_ring_ends_on_the_outer_lane_past_the_segment_end():
+    """On a ring a 3 s forecast runs on into the next arc. A car on the inner lane moving outward
+    at 1.5 m/s (12 m/s along) is forecast past the outer lane; settled, every point past r = 24
+    is moved back onto it, the ones on the next arc too (measured on the first arc alone they were
+    moved the wrong way and turned up to 90 degrees, found in review), heading along the ring."""
+    road = _two_lane_ring()
+    phase = 1.2  # near the first arc's end (pi/2): most of the forecast lies on the next arc
+    tangent = phase + np.pi / 2
+    out_angle = np.arctan2(1.5, 12.0)
+    xy = 21.0 * np.array([np.cos(phase), np.sin(phase)])
+    car = _car(xy[0], xy[1], tangent - out_angle, float(np.hypot(12.0, 1.5)), ("a", "b", 0))
+    raw = constant_velocity_obstacle(car, 3.0, 0.1)  # straight on: it leaves the ring outward
+    r_raw = np.hypot(*raw.forecasts[0].positions.T)
+    assert r_raw[-1] > 26.0
+    (settled,) = settle_lane_changes((raw,), road)
+    pts = settled.forecasts[0].positions
+    r = np.hypot(*pts.T)
+    past = r_raw > 24.0
+    assert past.sum() > 10 and np.all(r <= 24.0 + 1e-6)
+    np.testing.assert_allclose(r[past], 24.0, atol=1e-6)
+    np.testing.assert_allclose(pts[~past], raw.forecasts[0].positions[~past], atol=1e-12)
+    ring_heading = np.arctan2(pts[past, 1], pts[past, 0]) + np.pi / 2
+    np.testing.assert_allclose(np.cos(settled.forecasts[0].headings[past] - ring_heading), 1.0, atol=1e-9)
+    phases = np.arctan2(pts[past, 1], pts[past, 0]) % (2 * np.pi)
+    assert np.any(phases > np.pi / 2)  # some of them on the next arc

@@ -85,11 +85,20 @@ def test_the_first_frames_standing_car_never_reaches_the_planner():
             dets.boxes[:, 6] = 2.0 if k == 0 else 0.0
             return dataclasses.replace(dets, history_frames=min(k + 1, 3))
 
+    births = []  # (frame, tracker velocities at the frame's plan)
+
     def planner_inputs(*overrides):
         config = load_stack_config(None, ("mpc.solver.compile_functions=false", *overrides))
         agent = FullStackAgent("full", FirstFrame(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
         seen = []
-        agent.planner.plan = (lambda plan: lambda inp, *a, **k: (seen.append(inp), plan(inp, *a, **k))[1])(agent.planner.plan)
+        births.clear()
+
+        def plan(inp, *a, _plan=agent.planner.plan, **k):
+            seen.append(inp)
+            births.append([t.state[2:].copy() for t in agent.tracker_state.tracks])
+            return _plan(inp, *a, **k)
+
+        agent.planner.plan = plan
         run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=3)
         return seen
 
@@ -101,7 +110,10 @@ def test_the_first_frames_standing_car_never_reaches_the_planner():
                                [ego.speed * np.cos(ego.heading), ego.speed * np.sin(ego.heading), ego.heading], atol=1e-9)
     (car,) = seen[1].obstacles
     assert car.speed == pytest.approx(25.0, abs=0.5)
+    assert len(births[0]) == 1 and np.hypot(*births[0][0]) == pytest.approx(ego.speed)  # born on the ego-motion prior
     assert planner_inputs("tracker.report_first_frame=false")[0].obstacles == ()
+    # The switch off is the code before the prior: the first frame's track is born standing.
+    assert len(births[0]) == 1 and np.allclose(births[0][0], 0.0)
 
 
 class _FrameMissingCamera:

@@ -567,9 +567,48 @@ def test_a_lane_change_through_a_car_alongside_gives_way_to_the_current_lane():
     assert planner._planned_hit(X, kept_data) is None and np.max(np.abs(X[:, 1])) < 1.0  # stays in lane 0
     assert "lane change held: its plan hits obstacle 7" in kept.reason and kept.solve_time_ms > 1.0
     off = _planner(hold_lane_change=False)
-    assert off._hold_lane_change(inp, data, through) == (data, through)
+    kept_data, kept = off._hold_lane_change(inp, data, through)
+    assert kept_data is data and kept is through
     keep_inp = lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (car,), lanes, CommandKind.KEEP_LANE)
-    assert planner._hold_lane_change(keep_inp, data, through) == (data, through)
+    kept_data, kept = planner._hold_lane_change(keep_inp, data, through)
+    assert kept_data is data and kept is through
+
+
+def _change_right_beside_a_car(standing_gap_m: float):
+    """Two lanes, ego in lane 0 at 15 m/s told to change right; a 13 m/s car 3 m ahead in lane 1
+    and a car standing standing_gap_m ahead in lane 0."""
+    cars = (constant_velocity_obstacle(1, 3.0, 4.0, 13.0), constant_velocity_obstacle(2, standing_gap_m, 0.0, 0.0))
+    return lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), cars, straight_lanes(2), CommandKind.CHANGE_RIGHT)
+
+
+def _hits(traj, inp) -> list[int]:
+    return [c.obstacle_id for c in inp.obstacles
+            if any(boxes_overlap((traj.x[k], traj.y[k], traj.heading[k], 5.0, 2.0), (c.x + c.vx * traj.t_s[k], c.y, 0.0, 5.0, 2.0))
+                   for k in range(traj.t_s.size))]
+
+
+def test_plan_holds_the_lane_change_where_the_current_lane_clears():
+    """End to end through plan(): with the standing car 35 m ahead (a stop fits), the lane
+    change's plan (and its own stop) runs into the car beside; held, the plan stops in lane 0,
+    clear of both cars."""
+    inp = _change_right_beside_a_car(35.0)
+    unheld = _planner(hold_lane_change=False).plan(inp)
+    assert 1 in _hits(unheld.trajectory, inp) and np.max(unheld.trajectory.y) > 2.0  # the defect
+    held = _planner().plan(inp)
+    assert held.status is PlanStatus.OK and "lane change held: its plan hits obstacle 1" in held.stats.reason
+    assert _hits(held.trajectory, inp) == [] and np.max(np.abs(held.trajectory.y)) < 0.5
+
+
+def test_a_current_lane_that_does_not_clear_either_leaves_the_lane_change_to_its_own_stop():
+    """The standing car 25 m ahead: the current lane's plan cannot clear it, so the lane change
+    goes on to `_avoid_planned_collision` exactly as with the switch off (review: keeping the
+    current lane because it hits later drove through the standing car)."""
+    inp = _change_right_beside_a_car(25.0)
+    unheld = _planner(hold_lane_change=False).plan(inp)
+    held = _planner().plan(inp)
+    assert "the current lane's plan does not clear either" in held.stats.reason
+    np.testing.assert_allclose(held.trajectory.y, unheld.trajectory.y, atol=1e-9)
+    np.testing.assert_allclose(held.trajectory.speed, unheld.trajectory.speed, atol=1e-9)
 
 
 def test_hold_lane_change_must_be_a_bool():
