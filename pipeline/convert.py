@@ -79,21 +79,29 @@ def lane_following_forecast(road: RoadMap, lane_index, xy: np.ndarray, heading: 
     return Forecast(positions, lane_headings + rel, probability, dt_s)
 
 
+def lane_chain(road: RoadMap, lane_index, s_max: float) -> list:
+    """The lane `lane_index` and the straightest lanes after it (`RoadMap.next_lane`) until
+    s_max [m] from its start is covered, or the map ends: the lanes a lane-following forecast
+    runs on (`along_lanes`) and that `settle_lane_changes` measures its points on."""
+    chain = [road.lane(lane_index)]
+    total = chain[0].length
+    while total < s_max:
+        lane_index = road.next_lane(lane_index)
+        if lane_index is None or not road.has_lane(lane_index):
+            break
+        chain.append(road.lane(lane_index))
+        total += chain[-1].length
+    return chain
+
+
 def along_lanes(road: RoadMap, lane_index, s: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World positions (M, 2) [m] and lane headings (M,) [rad] of lane-frame points (arc length
     s (M,) [m] from the start of lane_index, lateral offset d (M,) [m]), with s running on past
     the lane's end into the straightest next lanes (`RoadMap.next_lane`); where the map ends
     (or before the lane's start) the lane's own extrapolation carries on."""
-    lane = road.lane(lane_index)
-    chain = [(0.0, lane)]  # (arc length of the lane's start, lane)
-    index = lane_index
-    s_max = float(np.max(s, initial=0.0))
-    while chain[-1][0] + chain[-1][1].length < s_max:
-        nxt = road.next_lane(index)
-        if nxt is None or not road.has_lane(nxt):
-            break
-        chain.append((chain[-1][0] + chain[-1][1].length, road.lane(nxt)))
-        index = nxt
+    lanes = lane_chain(road, lane_index, float(np.max(s, initial=0.0)))
+    starts = np.concatenate([[0.0], np.cumsum([ln.length for ln in lanes[:-1]])])
+    chain = list(zip(starts.tolist(), lanes))  # (arc length of the lane's start, lane)
     positions, headings = np.empty((len(s), 2)), np.empty(len(s))
     for k, (sk, dk) in enumerate(zip(np.asarray(s, dtype=float).tolist(), np.asarray(d, dtype=float).tolist())):
         start, ln = next(((a, ln) for a, ln in reversed(chain) if sk >= a), chain[0])
@@ -154,7 +162,8 @@ def _settled(ob: Obstacle, road: RoadMap) -> Obstacle:
     if not ahead:
         return ob  # moving toward the road's edge: no lane there to end in (left to the forecast)
     target = min(ahead, key=lambda c: sign * (c - d0))
-    chain = _lane_chain(road, index, s0 + max(float(np.hypot(p[0] - xy[0], p[1] - xy[1])) for fc in ob.forecasts for p in fc.positions[-1:]))
+    reach = max((float(np.hypot(*(fc.positions[-1] - xy))) for fc in ob.forecasts if len(fc.positions)), default=0.0)
+    chain = lane_chain(road, index, s0 + reach)
     forecasts = []
     for fc in ob.forecasts:
         pts = np.array(fc.positions, dtype=float)
@@ -177,20 +186,6 @@ def _settled(ob: Obstacle, road: RoadMap) -> Obstacle:
                 heads[k] = h_k
         forecasts.append(Forecast(pts, heads, fc.probability, fc.dt_s))
     return Obstacle(ob.obstacle_id, ob.x, ob.y, ob.heading, ob.length, ob.width, ob.vx, ob.vy, tuple(forecasts))
-
-
-def _lane_chain(road: RoadMap, index, s_max: float) -> list:
-    """The lane `index` and the straightest lanes after it (`RoadMap.next_lane`, as
-    `along_lanes` follows them) until s_max [m] from its start is covered, or the map ends."""
-    chain = [road.lane(index)]
-    total = chain[0].length
-    while total < s_max and len(chain) < 20:
-        index = road.next_lane(index)
-        if index is None or not road.has_lane(index):
-            break
-        chain.append(road.lane(index))
-        total += chain[-1].length
-    return chain
 
 
 def ground_truth_obstacles(obs: Observation, range_m: float, horizon_s: float) -> tuple[Obstacle, ...]:
