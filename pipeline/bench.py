@@ -36,30 +36,50 @@ def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, step
     }
 
 
-def bench_crossing_switch(scenario: str = "intersection-left", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
-    """What `perception.crossing_worst_case` costs the `full` step: the same junction episode
-    with the switch off and on, taking turns (off, on, off, on, ...), so both see the machine
-    of the same minutes. The runs' plans differ (the switch changes what the MPC sees), so the
-    step ratio is the whole stack's; the tracker stage, where the switch runs, is its own."""
+def bench_switch(off: tuple[str, ...], on: tuple[str, ...], scenario: str, seed: int = 0, steps: int = 150,
+                 repeats: int = 2, stages: tuple[str, ...] = ("total", "tracker")) -> dict:
+    """What a config switch costs the `full` step: the same episode with the `off` and the `on`
+    overrides (--set KEY=VALUE strings), taking turns (off, on, off, on, ...), so both see the
+    machine of the same minutes. The runs' plans differ (a switch changes what the MPC sees), so
+    the step ratio is the whole stack's; each stage in `stages` is reported too (medians and
+    p95 in ms, frames of each setting: an episode may end early under one of them)."""
     from pipeline.evaluate import load_stack_config
     from pipeline.stacks import build_stack
     from sims.runner import run_episode
     from sims.scenarios import get_scenario
 
-    frames: dict[str, dict[str, list[float]]] = {"off": {"total": [], "tracker": []}, "on": {"total": [], "tracker": []}}
+    frames: dict[str, dict[str, list[float]]] = {key: {stage: [] for stage in stages} for key in ("off", "on")}
     for _ in range(repeats):
-        for key, value in (("off", "false"), ("on", "true")):
-            agent = build_stack("full", load_stack_config(None, (f"perception.crossing_worst_case={value}",)))
+        for key, overrides in (("off", off), ("on", on)):
+            agent = build_stack("full", load_stack_config(None, overrides))
             record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=agent.sensor_fn, max_steps=steps)
-            for stage in ("total", "tracker"):
+            for stage in stages:
                 frames[key][stage].extend(f.latency_ms[stage] for f in record.frames if stage in f.latency_ms)
-    out: dict = {"scenario": scenario, "seed": seed, "frames_each": len(frames["on"]["total"])}
+    out: dict = {"scenario": scenario, "seed": seed, "frames_each": len(frames["on"]["total"]),
+                 "frames_off": len(frames["off"]["total"])}
     for key in ("off", "on"):
-        for stage in ("total", "tracker"):
+        for stage in stages:
             med, p95 = _stats(frames[key][stage])
             out[f"{key}_{stage}_median_ms"], out[f"{key}_{stage}_p95_ms"] = med, p95
     out["step_ratio_median"] = out["on_total_median_ms"] / out["off_total_median_ms"]
     return out
+
+
+def bench_crossing_switch(scenario: str = "intersection-left", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
+    """What `perception.crossing_worst_case` costs the `full` step (`bench_switch`; the tracker
+    stage is where the switch runs)."""
+    return bench_switch(("perception.crossing_worst_case=false",), ("perception.crossing_worst_case=true",),
+                        scenario, seed, steps, repeats)
+
+
+def bench_lane_change_switches(scenario: str = "exit", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
+    """What stop 35's two switches cost the `full` step together (`bench_switch`):
+    `run.settle_lane_changes` runs in the tracker stage, `mpc.hold_lane_change` in the planner's.
+    `exit`: lane changes on a multi-lane road, where both act (on `highway-dense` seed 0 the run
+    with them off crashes at frame 78, too few frames to compare)."""
+    keys = ("run.settle_lane_changes", "mpc.hold_lane_change")
+    return bench_switch(tuple(f"{k}=false" for k in keys), tuple(f"{k}=true" for k in keys), scenario, seed, steps, repeats,
+                        stages=("total", "tracker", "planner"))
 
 
 MPC_PROBLEMS = Path(__file__).resolve().parent.parent / "results" / "mpc_bench" / "problems.pkl"
@@ -127,6 +147,7 @@ def run_bench(out: Path, quick: bool = False) -> dict:
     result.update(bench_closed_loop(best, steps=40 if quick else 150))
     if best == "full":
         result["crossing_switch"] = bench_crossing_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
+        result["lane_change_switches"] = bench_lane_change_switches(steps=40 if quick else 150, repeats=1 if quick else 2)
     write_json(out / "bench.json", result)
     (out / "bench.md").write_text(markdown(result))
     return result

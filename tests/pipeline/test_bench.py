@@ -3,7 +3,7 @@ assertions: bench, not tests)."""
 
 import numpy as np
 
-from pipeline.bench import bench_crossing_switch
+from pipeline.bench import bench_crossing_switch, bench_lane_change_switches
 
 
 def test_crossing_switch_case_reports_both_settings():
@@ -11,5 +11,14 @@ def test_crossing_switch_case_reports_both_settings():
     assert out["scenario"] == "intersection-left" and out["frames_each"] == 3
     for key in ("off", "on"):
         for stage in ("total", "tracker"):
+            assert 0 < out[f"{key}_{stage}_median_ms"] <= out[f"{key}_{stage}_p95_ms"]
+    assert np.isclose(out["step_ratio_median"], out["on_total_median_ms"] / out["off_total_median_ms"])
+
+
+def test_lane_change_switches_case_reports_both_settings_and_the_planner_stage():
+    out = bench_lane_change_switches(steps=3, repeats=1)
+    assert out["scenario"] == "exit" and out["frames_each"] == out["frames_off"] == 3
+    for key in ("off", "on"):
+        for stage in ("total", "tracker", "planner"):
             assert 0 < out[f"{key}_{stage}_median_ms"] <= out[f"{key}_{stage}_p95_ms"]
     assert np.isclose(out["step_ratio_median"], out["on_total_median_ms"] / out["off_total_median_ms"])
