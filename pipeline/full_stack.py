@@ -242,6 +242,56 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
     return tuple(out)
 
 
+def _box_corners(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
+    """The four corners (4, 2) [m] of a box."""
+    c, s = np.cos(heading), np.sin(heading)
+    local = 0.5 * np.array([[length, width], [length, -width], [-length, -width], [-length, width]])
+    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+
+def clear_ego_overlap(ob: Obstacle, ego, inflation_m: tuple[float, float] = (0.0, 0.0), gap_m: float = 0.1) -> Obstacle | None:
+    """`ob` moved out of the ego's box, or None where it does not overlap it.
+
+    A perceived box that overlaps the ego at t = 0 cannot be where a car is: the ego would be in
+    a collision. The MPC refuses such an input (INVALID_INPUT) and brakes at its hardest, frame
+    after frame while the box stays -- on a highway with a car behind, or standing in a
+    junction. The box is wrong by its position error, so it is moved by the least distance that
+    separates it (separating-axis test over both boxes' axes) plus gap_m [m], its forecasts
+    with it. Along the obstacle's own length or width its inflation (`inflation_m`, long / lat
+    [m]: room for the position error) is given up first: the near face moves out, the far face
+    stays, down to the car's own size; only then does the box move as a whole. An axis of the
+    obstacle's own is preferred over one of the ego's within 5 cm, so a box aligned with the ego
+    keeps its size bookkeeping.
+
+    Stays without ground truth: it uses only the ego's own box and the perceived one."""
+    ego_c = _box_corners(ego.x, ego.y, ego.heading, ego.length, ego.width)
+    ob_c = _box_corners(ob.x, ob.y, ob.heading, ob.length, ob.width)
+    centre = np.array([ob.x, ob.y])
+    candidates = []  # (push [m], unit normal away from the ego, index of the obstacle's own dimension or None)
+    for h, own in ((ob.heading, 0), (ob.heading + np.pi / 2, 1), (ego.heading, None), (ego.heading + np.pi / 2, None)):
+        u = np.array([np.cos(h), np.sin(h)])
+        pe, po = ego_c @ u, ob_c @ u
+        if pe.max() <= po.min() or po.max() <= pe.min():
+            return None  # separated along this axis: no overlap
+        if float((centre - np.array([ego.x, ego.y])) @ u) >= 0.0:
+            candidates.append((float(pe.max() + gap_m - po.min()), u, own))
+        else:
+            candidates.append((float(po.max() - pe.min() + gap_m), -u, own))
+    push, n, own = min(candidates, key=lambda c: c[0] - (0.05 if c[2] is not None else 0.0))
+    length, width = ob.length, ob.width
+    shift = push
+    if own is not None:
+        size = (length, width)[own]
+        own_size = max(size - inflation_m[own], 0.0)
+        new_size = max(size - push, own_size)
+        shift = push - 0.5 * (size - new_size)  # the far face stays where it was
+        length, width = (new_size, width) if own == 0 else (length, new_size)
+    d = shift * n
+    forecasts = tuple(dataclasses.replace(fc, positions=fc.positions + d) for fc in ob.forecasts)
+    return dataclasses.replace(ob, x=float(ob.x + d[0]), y=float(ob.y + d[1]), length=float(length), width=float(width),
+                               forecasts=forecasts)
+
+
 def pose_history(obs: Observation, feedback: bool, min_history: int = 3) -> list[tuple[float, float, float]]:
     """The ego pose history (x, y, heading), oldest first, the current pose last: the executed
     poses (feedback) or a straight-ahead history at the current pose (feedback off: fixed
@@ -318,6 +368,12 @@ class FullStackAgent(PlannerAgent):
         if pc.crossing_worst_case:
             obstacles = crossing_worst_case_modes(obstacles, tracks, obs.road, obs.ego, steps, obs.dt_s,
                                                   pc.crossing_speed_fraction, pc.crossing_standing_mps, pc.crossing_mode_probability)
+        if pc.clear_ego_overlap:
+            inflation = (pc.obstacle_inflation_long_m, pc.obstacle_inflation_lat_m)
+            cleared = [clear_ego_overlap(ob, obs.ego, inflation) if ob.is_finite() else None for ob in obstacles]
+            if any(c is not None for c in cleared):
+                events.extend("obstacle_moved_off_ego" for c in cleared if c is not None)
+                obstacles = tuple(ob if c is None else c for ob, c in zip(obstacles, cleared))
         latency["tracker"] = 1e3 * (time.perf_counter() - t1)
         return obstacles
 

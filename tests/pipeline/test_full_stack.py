@@ -9,10 +9,11 @@ import pytest
 
 from perception.inference import Detections
 from pipeline.evaluate import load_stack_config
-from pipeline.full_stack import FeedbackConfig, FullStackAgent, detections_to_world, snap_to_lane_centres, tracks_to_obstacles
+from pipeline.full_stack import FeedbackConfig, FullStackAgent, clear_ego_overlap, detections_to_world, snap_to_lane_centres, tracks_to_obstacles
 from pipeline.results import episode_summary
 from pipeline.tracker import Detection, Tracker, TrackerState
 from planner.mpc import MpcPlanner
+from planner.types import EgoState, Forecast, Obstacle, boxes_overlap
 from sims.runner import run_episode
 from sims.scenarios import get_scenario
 
@@ -432,3 +433,67 @@ def test_full_stack_passes_the_crossing_settings_to_the_worst_case_modes(monkeyp
             assert calls[0] == (30, pytest.approx(0.1), 0.5, 1.0, 0.4)
         elif expect:
             assert calls[0] == (30, pytest.approx(0.1), 0.8, 1.0, 0.3)  # the defaults
+
+
+def _obstacle(x, y, heading=0.0, length=6.0, width=3.0):
+    fc = Forecast(np.array([[x + 1.0, y], [x + 2.0, y]]), np.zeros(2), 1.0)
+    return Obstacle(7, x, y, heading, length, width, 10.0, 0.0, (fc,))
+
+
+def _overlaps(ego, ob):
+    return boxes_overlap((ego.x, ego.y, ego.heading, ego.length, ego.width), (ob.x, ob.y, ob.heading, ob.length, ob.width))
+
+
+def test_a_box_overlapping_the_ego_gives_up_its_inflation_then_moves_out():
+    ego = EgoState(0.0, 0.0, 0.0, 20.0)  # 5 m x 2 m: its front at x = 2.5, its left side at y = 1
+    assert clear_ego_overlap(_obstacle(20.0, 0.0), ego, (1.0, 1.0)) is None
+    # 0.3 m into the ego's front (rear face at 2.2): the near face moves to 2.5 + 0.1, the far one stays.
+    ahead = clear_ego_overlap(_obstacle(5.2, 0.0), ego, (1.0, 1.0))
+    assert (ahead.x, ahead.y, ahead.length, ahead.width) == pytest.approx((5.4, 0.0, 5.6, 3.0))
+    # 1.5 m in: the 1 m of inflation is not enough; at the car's own 5 m the box moves as a whole.
+    deep = clear_ego_overlap(_obstacle(4.0, 0.0), ego, (1.0, 1.0))
+    assert (deep.x, deep.length) == pytest.approx((5.1, 5.0))
+    np.testing.assert_allclose(deep.forecasts[0].positions, [[6.1, 0.0], [7.1, 0.0]])  # forecasts move with it
+    # Beside: pushed sideways, the width's inflation given up first.
+    beside = clear_ego_overlap(_obstacle(0.0, 1.5), ego, (1.0, 1.0))
+    assert (beside.x, beside.y, beside.length, beside.width) == pytest.approx((0.0, 2.1, 6.0, 2.0))
+    behind = clear_ego_overlap(_obstacle(-4.0, 0.3), ego, (1.0, 1.0))
+    assert behind.x == pytest.approx(-5.1) and behind.length == pytest.approx(5.0)
+    for ob in (_obstacle(3.0, 2.0, heading=0.5), _obstacle(0.5, -1.0, heading=1.2, length=4.5, width=1.8)):
+        moved = clear_ego_overlap(ob, ego, (1.0, 1.0))
+        assert moved is not None and not _overlaps(ego, moved)
+    # Without inflation to give up, the size stays.
+    assert clear_ego_overlap(_obstacle(5.2, 0.0), ego).length == pytest.approx(6.0)
+
+
+def test_a_perceived_car_inside_the_ego_is_moved_out_not_braked_for():
+    """The scripted car sits 4 m ahead of the ego's centre, 5 m long: 1 m inside its front.
+    With perception.clear_ego_overlap (the default) the planner gets it moved out and plans;
+    switched off, the MPC refuses every frame's input and brakes."""
+    class Inside(ScriptedPerception):
+        def step(self, *args):
+            dets = super().step(*args)
+            dets.boxes[:, :2] = [4.0, 0.0]
+            dets.boxes[:, 7] = 25.0
+            return dets
+
+    def run(*overrides):
+        config = load_stack_config(None, ("mpc.solver.compile_functions=false", *overrides))
+        agent = FullStackAgent("full", Inside(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
+        seen = []
+
+        def plan(inp, *a, _plan=agent.planner.plan, **k):
+            seen.append(inp)
+            return _plan(inp, *a, **k)
+
+        agent.planner.plan = plan
+        record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=4)
+        return record, seen
+
+    record, seen = run()
+    assert all(not _overlaps(inp.ego, ob) for inp in seen for ob in inp.obstacles)
+    assert sum(len(inp.obstacles) for inp in seen) >= 3
+    assert all(f.status != "invalid_input" for f in record.frames)
+    assert episode_summary(record)["events"].get("obstacle_moved_off_ego", 0) >= 3
+    record, _ = run("perception.clear_ego_overlap=false")
+    assert sum(f.status == "invalid_input" for f in record.frames) >= 3
