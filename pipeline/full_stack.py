@@ -261,19 +261,28 @@ def clear_ego_overlap(ob: Obstacle, ego, inflation_m: tuple[float, float] = (0.0
     [m]: room for the position error) is given up first: the near face moves out, the far face
     stays, down to the car's own size; only then does the box move as a whole. An axis of the
     obstacle's own is preferred over one of the ego's within 5 cm, so a box aligned with the ego
-    keeps its size bookkeeping.
+    keeps its size bookkeeping. A box whose centre sits near the ego's goes out on whichever side
+    its centre is, so a track jittering across the ego's centre line would be put on one side,
+    then the other; such a box is a phantom or badly placed either way.
 
     Stays without ground truth: it uses only the ego's own box and the perceived one."""
     ego_c = _box_corners(ego.x, ego.y, ego.heading, ego.length, ego.width)
     ob_c = _box_corners(ob.x, ob.y, ob.heading, ob.length, ob.width)
     centre = np.array([ob.x, ob.y])
+    forward, left = np.array([np.cos(ego.heading), np.sin(ego.heading)]), np.array([-np.sin(ego.heading), np.cos(ego.heading)])
+    offset = centre - np.array([ego.x, ego.y])
     candidates = []  # (push [m], unit normal away from the ego, index of the obstacle's own dimension or None)
     for h, own in ((ob.heading, 0), (ob.heading + np.pi / 2, 1), (ego.heading, None), (ego.heading + np.pi / 2, None)):
         u = np.array([np.cos(h), np.sin(h)])
         pe, po = ego_c @ u, ob_c @ u
-        if pe.max() <= po.min() or po.max() <= pe.min():
-            return None  # separated along this axis: no overlap
-        if float((centre - np.array([ego.x, ego.y])) @ u) >= 0.0:
+        if pe.max() < po.min() or po.max() < pe.min():
+            return None  # separated along this axis (touching counts as overlap, as in boxes_overlap)
+        # Away from the ego along u; a centre on the ego's own (to 1 mm) goes ahead, else left,
+        # of the ego, whichever way the box's heading happens to be written (h or h + pi).
+        side = float(offset @ u)
+        if abs(side) < 1e-3:
+            side = float(forward @ u) if abs(float(forward @ u)) > 1e-3 else float(left @ u)
+        if side >= 0.0:
             candidates.append((float(pe.max() + gap_m - po.min()), u, own))
         else:
             candidates.append((float(po.max() - pe.min() + gap_m), -u, own))
@@ -282,7 +291,7 @@ def clear_ego_overlap(ob: Obstacle, ego, inflation_m: tuple[float, float] = (0.0
     shift = push
     if own is not None:
         size = (length, width)[own]
-        own_size = max(size - inflation_m[own], 0.0)
+        own_size = max(size - inflation_m[own], 0.1)  # a box keeps a size, however large the inflation
         new_size = max(size - push, own_size)
         shift = push - 0.5 * (size - new_size)  # the far face stays where it was
         length, width = (new_size, width) if own == 0 else (length, new_size)

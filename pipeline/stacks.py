@@ -116,14 +116,15 @@ class PerceptionStackConfig:
     # episode (README, "Measured results"). The learned and hybrid stacks, which share this
     # perception, get it too (not re-measured).
     crossing_worst_case: bool = True
+    crossing_speed_fraction: float = 0.8
+    crossing_standing_mps: float = 1.0
+    crossing_mode_probability: float = 0.3
     # A perceived box overlapping the ego at t = 0 is moved out of it before planning
     # (`pipeline.full_stack.clear_ego_overlap`: inflation given up first, then the box pushed),
     # instead of reaching the MPC, which refuses the input and brakes at its hardest. Stop 35's
     # replays found such boxes in 21 of 80 `full` episodes (seeds 310-319), up to 79 frames in one.
+    # The `learned` and `hybrid` stacks, which share this perception, get it too (not measured).
     clear_ego_overlap: bool = True
-    crossing_speed_fraction: float = 0.8
-    crossing_standing_mps: float = 1.0
-    crossing_mode_probability: float = 0.3
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:

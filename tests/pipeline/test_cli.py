@@ -126,10 +126,11 @@ def test_folder_written_before_a_config_key_existed_resumes(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("key", ["tracker.yaw_flip_correction", "tracker.report_first_frame", "mpc.hold_lane_change",
-                                 "run.settle_lane_changes"])
+                                 "run.settle_lane_changes", "perception.clear_ego_overlap"])
 def test_folder_written_before_a_switch_ran_without_it(tmp_path, capsys, key):
     """`tracker.yaw_flip_correction` (stop 33), `tracker.report_first_frame` (stop 34),
-    `mpc.hold_lane_change` and `run.settle_lane_changes` (stop 35) are on by default since they
+    `mpc.hold_lane_change` and `run.settle_lane_changes` (stop 35), `perception.clear_ego_overlap`
+    (stop 36) are on by default since they
     exist; a folder written before ran without them, so today's default is another run (refused,
     naming the key) and the switch set off resumes."""
     out = tmp_path / "a"

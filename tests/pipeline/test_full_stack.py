@@ -459,9 +459,21 @@ def test_a_box_overlapping_the_ego_gives_up_its_inflation_then_moves_out():
     assert (beside.x, beside.y, beside.length, beside.width) == pytest.approx((0.0, 2.1, 6.0, 2.0))
     behind = clear_ego_overlap(_obstacle(-4.0, 0.3), ego, (1.0, 1.0))
     assert behind.x == pytest.approx(-5.1) and behind.length == pytest.approx(5.0)
-    for ob in (_obstacle(3.0, 2.0, heading=0.5), _obstacle(0.5, -1.0, heading=1.2, length=4.5, width=1.8)):
-        moved = clear_ego_overlap(ob, ego, (1.0, 1.0))
-        assert moved is not None and not _overlaps(ego, moved)
+    for ob in (_obstacle(3.0, 2.0, heading=0.5), _obstacle(0.5, -1.0, heading=1.2, length=4.5, width=1.8),
+               _obstacle(0.3, 0.2, heading=np.pi / 2 + 1e-3), _obstacle(0.0, 0.0, length=12.0, width=6.0)):
+        moved = clear_ego_overlap(ob, ego)  # no inflation: a pure translation d
+        d = np.array([moved.x - ob.x, moved.y - ob.y])
+        assert not _overlaps(ego, moved)
+        np.testing.assert_allclose(moved.forecasts[0].positions - ob.forecasts[0].positions, np.tile(d, (2, 1)), atol=1e-12)
+        # The least move (to within the 0.1 m gap and the 5 cm preference): 0.16 m less along d overlaps.
+        back = dataclasses.replace(moved, x=moved.x - 0.16 * d[0] / np.hypot(*d), y=moved.y - 0.16 * d[1] / np.hypot(*d))
+        assert _overlaps(ego, back)
+    # Touching is overlapping, as for the MPC's check: pushed out by the gap.
+    assert clear_ego_overlap(_obstacle(5.5, 0.0), ego).x == pytest.approx(5.6)
+    # A centre on the ego's goes ahead of it, whichever way its heading is written.
+    for heading in (0.0, np.pi):
+        on_centre = clear_ego_overlap(_obstacle(0.0, 0.0, heading=heading, length=3.0, width=6.0), ego)
+        assert (on_centre.x, on_centre.y) == pytest.approx((4.1, 0.0))
     # Without inflation to give up, the size stays.
     assert clear_ego_overlap(_obstacle(5.2, 0.0), ego).length == pytest.approx(6.0)
 
