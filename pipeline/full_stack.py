@@ -266,6 +266,9 @@ def clear_ego_overlap(ob: Obstacle, ego, inflation_m: tuple[float, float] = (0.0
     then the other; such a box is a phantom or badly placed either way.
 
     Stays without ground truth: it uses only the ego's own box and the perceived one."""
+    reach = 0.5 * (np.hypot(ego.length, ego.width) + np.hypot(ob.length, ob.width))
+    if (ob.x - ego.x) ** 2 + (ob.y - ego.y) ** 2 > reach * reach:
+        return None  # farther apart than the two half-diagonals: the common case, kept cheap
     ego_c = _box_corners(ego.x, ego.y, ego.heading, ego.length, ego.width)
     ob_c = _box_corners(ob.x, ob.y, ob.heading, ob.length, ob.width)
     centre = np.array([ob.x, ob.y])
