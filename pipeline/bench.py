@@ -37,24 +37,29 @@ def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, step
 
 
 def bench_switch(off: tuple[str, ...], on: tuple[str, ...], scenario: str, seed: int = 0, steps: int = 150,
-                 repeats: int = 2, stages: tuple[str, ...] = ("total", "tracker")) -> dict:
+                 repeats: int = 2, stages: tuple[str, ...] = ("total", "tracker"), events: tuple[str, ...] = ()) -> dict:
     """What a config switch costs the `full` step: the same episode with the `off` and the `on`
     overrides (--set KEY=VALUE strings), taking turns (off, on, off, on, ...), so both see the
     machine of the same minutes. The runs' plans differ (a switch changes what the MPC sees), so
     the step ratio is the whole stack's; each stage in `stages` is reported too (medians and
-    p95 in ms, frames of each setting: an episode may end early under one of them)."""
+    p95 in ms, frames of each setting: an episode may end early under one of them), and for each
+    text in `events` the frames of each setting with an event containing it (whether the switch
+    acted on this episode)."""
     from pipeline.evaluate import load_stack_config
     from pipeline.stacks import build_stack
     from sims.runner import run_episode
     from sims.scenarios import get_scenario
 
     frames: dict[str, dict[str, list[float]]] = {key: {stage: [] for stage in stages} for key in ("off", "on")}
+    event_frames = {key: {text: 0 for text in events} for key in ("off", "on")}
     for _ in range(repeats):
         for key, overrides in (("off", off), ("on", on)):
             agent = build_stack("full", load_stack_config(None, overrides))
             record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=agent.sensor_fn, max_steps=steps)
             for stage in stages:
                 frames[key][stage].extend(f.latency_ms[stage] for f in record.frames if stage in f.latency_ms)
+            for text in events:
+                event_frames[key][text] += sum(any(text in e for e in f.events) for f in record.frames)
     out: dict = {"scenario": scenario, "seed": seed, "frames_each": len(frames["on"]["total"]),
                  "frames_off": len(frames["off"]["total"])}
     for key in ("off", "on"):
@@ -62,6 +67,9 @@ def bench_switch(off: tuple[str, ...], on: tuple[str, ...], scenario: str, seed:
             med, p95 = _stats(frames[key][stage])
             out[f"{key}_{stage}_median_ms"], out[f"{key}_{stage}_p95_ms"] = med, p95
     out["step_ratio_median"] = out["on_total_median_ms"] / out["off_total_median_ms"]
+    for key in ("off", "on"):
+        for text in events:
+            out[f"{key}_frames_with:{text}"] = event_frames[key][text]
     return out
 
 
@@ -80,6 +88,15 @@ def bench_lane_change_switches(scenario: str = "exit", seed: int = 0, steps: int
     keys = ("run.settle_lane_changes", "mpc.hold_lane_change")
     return bench_switch(tuple(f"{k}=false" for k in keys), tuple(f"{k}=true" for k in keys), scenario, seed, steps, repeats,
                         stages=("total", "tracker", "planner"))
+
+
+def bench_ego_overlap_switch(scenario: str = "highway", seed: int = 362, steps: int = 150, repeats: int = 2) -> dict:
+    """What `perception.clear_ego_overlap` (stop 36) costs the `full` step (`bench_switch`; it
+    runs in the tracker stage). `highway` seed 362: with the switch off, stop 36's run of it gave
+    the MPC a box overlapping the ego on 15 frames; the frames where that happened here, and
+    where a box was moved, are counted."""
+    return bench_switch(("perception.clear_ego_overlap=false",), ("perception.clear_ego_overlap=true",), scenario, seed, steps,
+                        repeats, events=("overlaps the ego", "obstacle_moved_off_ego"))
 
 
 MPC_PROBLEMS = Path(__file__).resolve().parent.parent / "results" / "mpc_bench" / "problems.pkl"
@@ -148,6 +165,7 @@ def run_bench(out: Path, quick: bool = False) -> dict:
     if best == "full":
         result["crossing_switch"] = bench_crossing_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["lane_change_switches"] = bench_lane_change_switches(steps=40 if quick else 150, repeats=1 if quick else 2)
+        result["ego_overlap_switch"] = bench_ego_overlap_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
     write_json(out / "bench.json", result)
     (out / "bench.md").write_text(markdown(result))
     return result

@@ -3,7 +3,7 @@ assertions: bench, not tests)."""
 
 import numpy as np
 
-from pipeline.bench import bench_crossing_switch, bench_lane_change_switches
+from pipeline.bench import bench_crossing_switch, bench_ego_overlap_switch, bench_lane_change_switches
 
 
 def test_crossing_switch_case_reports_both_settings():
@@ -22,3 +22,12 @@ def test_lane_change_switches_case_reports_both_settings_and_the_planner_stage()
         for stage in ("total", "tracker", "planner"):
             assert 0 < out[f"{key}_{stage}_median_ms"] <= out[f"{key}_{stage}_p95_ms"]
     assert np.isclose(out["step_ratio_median"], out["on_total_median_ms"] / out["off_total_median_ms"])
+
+
+def test_ego_overlap_switch_case_counts_the_frames_the_switch_acted_on():
+    out = bench_ego_overlap_switch(steps=3, repeats=1)
+    assert out["scenario"] == "highway" and out["frames_each"] == 3
+    assert 0 < out["on_tracker_median_ms"] <= out["on_tracker_p95_ms"]
+    # With the switch on no input reaches the MPC overlapping the ego; the counts are whole frames.
+    assert out["on_frames_with:overlaps the ego"] == 0
+    assert all(0 <= out[f"{k}_frames_with:{t}"] <= 3 for k in ("off", "on") for t in ("overlaps the ego", "obstacle_moved_off_ego"))
