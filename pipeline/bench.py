@@ -90,10 +90,10 @@ def bench_lane_change_switches(scenario: str = "exit", seed: int = 0, steps: int
                         stages=("total", "tracker", "planner"))
 
 
-def bench_ego_overlap_switch(scenario: str = "highway", seed: int = 362, steps: int = 150, repeats: int = 2) -> dict:
+def bench_ego_overlap_switch(scenario: str = "highway", seed: int = 361, steps: int = 150, repeats: int = 2) -> dict:
     """What `perception.clear_ego_overlap` (stop 36) costs the `full` step (`bench_switch`; it
-    runs in the tracker stage). `highway` seed 362: with the switch off, stop 36's run of it gave
-    the MPC a box overlapping the ego on 15 frames; the frames where that happened here, and
+    runs in the tracker stage). `highway` seed 361: with the switch off, stop 36's run of it gave
+    the MPC a box overlapping the ego on frames 87-94; the frames where that happened here, and
     where a box was moved, are counted."""
     return bench_switch(("perception.clear_ego_overlap=false",), ("perception.clear_ego_overlap=true",), scenario, seed, steps,
                         repeats, events=("overlaps the ego", "obstacle_moved_off_ego"))
