@@ -10,13 +10,14 @@ history (fixed start point, sizes unchanged), the ablation of issue 6.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.convert import LANE_FORECAST_MIN_SPEED_MPS, lane_following_forecast, settle_lane_changes
-from planner.types import Forecast, Obstacle
+from planner.types import Forecast, Obstacle, box_corners
 from pipeline.stacks import FORECAST_SOURCES, PlannerAgent, StackConfig
 from pipeline.tracker import Detection, Tracker, TrackerConfig, TrackerState, constant_velocity_forecast
 from sims.runner import EpisodeInfo
@@ -242,13 +243,6 @@ def crossing_worst_case_modes(obstacles: tuple[Obstacle, ...], tracks, road, ego
     return tuple(out)
 
 
-def _box_corners(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
-    """The four corners (4, 2) [m] of a box."""
-    c, s = np.cos(heading), np.sin(heading)
-    local = 0.5 * np.array([[length, width], [length, -width], [-length, -width], [-length, width]])
-    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
-
-
 def clear_ego_overlap(ob: Obstacle, ego, inflation_m: tuple[float, float] = (0.0, 0.0), gap_m: float = 0.1) -> Obstacle | None:
     """`ob` moved out of the ego's box, or None where it does not overlap it.
 
@@ -269,10 +263,9 @@ def clear_ego_overlap(ob: Obstacle, ego, inflation_m: tuple[float, float] = (0.0
     reach = 0.5 * (np.hypot(ego.length, ego.width) + np.hypot(ob.length, ob.width))
     if (ob.x - ego.x) ** 2 + (ob.y - ego.y) ** 2 > reach * reach:
         return None  # farther apart than the two half-diagonals: the common case, kept cheap
-    ego_c = _box_corners(ego.x, ego.y, ego.heading, ego.length, ego.width)
-    ob_c = _box_corners(ob.x, ob.y, ob.heading, ob.length, ob.width)
+    ego_c = box_corners(ego.x, ego.y, ego.heading, ego.length, ego.width)
+    ob_c = box_corners(ob.x, ob.y, ob.heading, ob.length, ob.width)
     centre = np.array([ob.x, ob.y])
-    forward, left = np.array([np.cos(ego.heading), np.sin(ego.heading)]), np.array([-np.sin(ego.heading), np.cos(ego.heading)])
     offset = centre - np.array([ego.x, ego.y])
     candidates = []  # (push [m], unit normal away from the ego, index of the obstacle's own dimension or None)
     for h, own in ((ob.heading, 0), (ob.heading + np.pi / 2, 1), (ego.heading, None), (ego.heading + np.pi / 2, None)):
@@ -284,7 +277,8 @@ def clear_ego_overlap(ob: Obstacle, ego, inflation_m: tuple[float, float] = (0.0
         # of the ego, whichever way the box's heading happens to be written (h or h + pi).
         side = float(offset @ u)
         if abs(side) < 1e-3:
-            side = float(forward @ u) if abs(float(forward @ u)) > 1e-3 else float(left @ u)
+            ahead = math.cos(h - ego.heading)  # u against the ego's forward axis
+            side = ahead if abs(ahead) > 1e-3 else math.sin(h - ego.heading)  # ... else its left one
         if side >= 0.0:
             candidates.append((float(pe.max() + gap_m - po.min()), u, own))
         else:

@@ -121,8 +121,10 @@ class PerceptionStackConfig:
     crossing_mode_probability: float = 0.3
     # A perceived box overlapping the ego at t = 0 is moved out of it before planning
     # (`pipeline.full_stack.clear_ego_overlap`: inflation given up first, then the box pushed),
-    # instead of reaching the MPC, which refuses the input and brakes at its hardest. Stop 35's
-    # replays found such boxes in 21 of 80 `full` episodes (seeds 310-319), up to 79 frames in one.
+    # instead of reaching the MPC, which refuses the input and brakes at its hardest. On seeds
+    # 360-374 (120 episodes, pre-registered) such boxes reached the MPC on 161 frames of 23
+    # episodes without it, none with it; `full` crashed in 8 episodes without it, 7 with it (README,
+    # "Measured results", stop 36).
     # The `learned` and `hybrid` stacks, which share this perception, get it too (not measured).
     clear_ego_overlap: bool = True
 

@@ -324,15 +324,16 @@ def braking_trajectory(ego: EgoState, horizon_s: float = 3.0, dt_s: float = 0.1,
     return Trajectory(t, x0 + dist * np.cos(h0), y0 + dist * np.sin(h0), np.full(n, h0), v, acc, np.zeros(n))
 
 
+def box_corners(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
+    """The four corners (4, 2) [m] of a box (centre x, y [m], heading [rad], length, width [m])."""
+    c, s = math.cos(heading), math.sin(heading)
+    loc = np.array([[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]])
+    return loc @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+
 def boxes_overlap(a: tuple[float, float, float, float, float], b: tuple[float, float, float, float, float]) -> bool:
     """Separating-axis test for two boxes (x, y, heading, length, width) [m, rad]."""
-
-    def corners(x, y, h, length, width):
-        c, s = math.cos(h), math.sin(h)
-        loc = np.array([[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]])
-        return loc @ np.array([[c, s], [-s, c]]) + np.array([x, y])
-
-    ca_, cb = corners(*a), corners(*b)
+    ca_, cb = box_corners(*a), box_corners(*b)
     for h in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
         axis = np.array([math.cos(h), math.sin(h)])
         pa, pb = ca_ @ axis, cb @ axis

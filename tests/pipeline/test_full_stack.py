@@ -474,6 +474,9 @@ def test_a_box_overlapping_the_ego_gives_up_its_inflation_then_moves_out():
     for heading in (0.0, np.pi):
         on_centre = clear_ego_overlap(_obstacle(0.0, 0.0, heading=heading, length=3.0, width=6.0), ego)
         assert (on_centre.x, on_centre.y) == pytest.approx((4.1, 0.0))
+        # ... and where the least push is sideways, to the ego's left (+y at heading 0).
+        sideways = clear_ego_overlap(_obstacle(0.0, 0.0, heading=heading, length=12.0, width=2.2), ego)
+        assert (sideways.x, sideways.y) == pytest.approx((0.0, 2.2))
     # Without inflation to give up, the size stays.
     assert clear_ego_overlap(_obstacle(5.2, 0.0), ego).length == pytest.approx(6.0)
 
