@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,14 +85,16 @@ def detections_to_world(dets, ego, ego_prior: bool = True) -> list[Detection]:
     return out
 
 
-def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float, min_score: float = 0.0) -> list[Detection]:
+def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float, min_score: float | Sequence[float] = 0.0) -> list[Detection]:
     """Detections within max_offset_m [m] of their closest lane's centre line (closest by
     position and heading; `road` is the sims.roads.RoadMap) moved sideways onto it, their
     forecasts shifted by the same vector; the others unchanged. Detections scored below
-    min_score are left as they are (the tracker ignores them: no lane search for them)."""
+    min_score (one for all, or one per detection) are left as they are (the tracker ignores
+    them: no lane search for them)."""
     out = []
-    for det in detections:
-        if not det.is_finite() or det.score < min_score:  # the tracker drops it
+    min_scores = np.broadcast_to(np.asarray(min_score, dtype=float), (len(detections),))
+    for det, floor in zip(detections, min_scores):
+        if not det.is_finite() or det.score < floor:  # the tracker drops it
             out.append(det)
             continue
         xy = np.array([det.x, det.y])
@@ -105,6 +108,17 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
         out.append(dataclasses.replace(det, x=float(centre[0]), y=float(centre[1]),
                                        forecasts=None if det.forecasts is None else det.forecasts + shift))
     return out
+
+
+def near_field_thresholds(detections: list[Detection], ego_xy, near_range_m: float, near_threshold: float,
+                          threshold: float) -> list[float]:
+    """The score each detection is kept from: near_threshold for a centre within near_range_m
+    [m] of ego_xy (world frame, as the detections), threshold for the others (all of them when
+    near_range_m is 0). A non-finite centre is not near."""
+    if near_range_m <= 0:
+        return [threshold] * len(detections)
+    ex, ey = float(ego_xy[0]), float(ego_xy[1])
+    return [near_threshold if math.hypot(d.x - ex, d.y - ey) <= near_range_m else threshold for d in detections]
 
 
 def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
@@ -358,9 +372,21 @@ class FullStackAgent(PlannerAgent):
         latency["perception"] = 1e3 * (t1 - t0)
         detections = detections_to_world(dets, obs.ego, self.tracker.config.report_first_frame) if dets is not None else []
         pc = self.config.perception
+        tracker_thresholds = None
+        if pc.near_range_m > 0 and detections:
+            # The perception kept everything from the lower of the two thresholds
+            # (PerceptionStackConfig.detector_score_threshold); the far field's is applied here.
+            near = (pc.near_range_m, pc.near_score_threshold)
+            floors = near_field_thresholds(detections, obs.ego.position, *near, pc.score_threshold)
+            detections = [d for d, floor in zip(detections, floors) if not d.score < floor]
+            tracker_thresholds = near_field_thresholds(detections, obs.ego.position, *near, self.tracker.config.score_threshold)
+            # Each detection the tracker takes only for being near: the phantom count's numerator.
+            events.extend("near_field_detection" for d, floor in zip(detections, tracker_thresholds)
+                          if floor <= d.score < self.tracker.config.score_threshold)
         if pc.lane_snap_m > 0 and detections:
-            detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m, self.tracker.config.score_threshold)
-        self.tracker_state, report = self.tracker.step(self.tracker_state, detections, obs.dt_s)
+            min_score = self.tracker.config.score_threshold if tracker_thresholds is None else tracker_thresholds
+            detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m, min_score)
+        self.tracker_state, report = self.tracker.step(self.tracker_state, detections, obs.dt_s, tracker_thresholds)
         events.extend(f"tracker:{e}" for e in report.events if e != "no_detections" or dets is not None)
         run = self.config.run
         steps = int(round(run.forecast_horizon_s / obs.dt_s))

@@ -127,10 +127,22 @@ class PerceptionStackConfig:
     # "Measured results", stop 36).
     # The `learned` and `hybrid` stacks, which share this perception, get it too (not measured).
     clear_ego_overlap: bool = True
+    # Near field [m]: detections whose centre is within near_range_m of the ego's centre are
+    # kept from near_score_threshold up, by this stack's filter and by the tracker (whose own
+    # tracker.score_threshold stays for the rest); 0 = off. The detector scores cars 6-12 m
+    # ahead lower than farther ones (stop 36: a car 9 m ahead at 0.22-0.29 every frame until
+    # 5.6 m, the start of two highway-dense crashes), and a car that close is the one the plan
+    # cannot miss; a phantom there costs a brake, a miss a collision.
+    near_range_m: float = 0.0
+    near_score_threshold: float = 0.2
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
             raise ValueError("perception.score_threshold must be in [0, 1]")
+        if not 0.0 <= self.near_score_threshold <= 1.0:
+            raise ValueError(f"perception.near_score_threshold must be in [0, 1], got {self.near_score_threshold}")
+        if not (math.isfinite(self.near_range_m) and self.near_range_m >= 0):
+            raise ValueError(f"perception.near_range_m must be finite and >= 0, got {self.near_range_m}")
         if self.threads < 1:
             raise ValueError("perception.threads must be >= 1")
         if self.max_forecast_modes < 1:
@@ -151,6 +163,10 @@ class PerceptionStackConfig:
 
     def checkpoint_path(self):
         return repo_path(self.checkpoint)
+
+    def detector_score_threshold(self) -> float:
+        """The lowest score any detection is kept from (the near field's, when it is on)."""
+        return min(self.score_threshold, self.near_score_threshold) if self.near_range_m > 0 else self.score_threshold
 
 
 @dataclass(frozen=True)
@@ -354,7 +370,7 @@ def _perception(config: StackConfig, *, scene_features: bool):
         raise ValueError(f"perception.checkpoint: no such file {path} (train one with egoflow train, or use a shipped one)")
     torch.set_num_threads(config.perception.threads)
     model, _ = load_checkpoint(path, camera=dataclasses.asdict(config.camera), camera_source="the stack's [camera]")
-    return FlowADPerception(model, score_threshold=config.perception.score_threshold, scene_features=scene_features)
+    return FlowADPerception(model, score_threshold=config.perception.detector_score_threshold(), scene_features=scene_features)
 
 
 def build_full_stack(config: StackConfig, name: str = "full"):

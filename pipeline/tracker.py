@@ -10,6 +10,7 @@ the report says what happened.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -304,23 +305,32 @@ class Tracker:
         return np.diag([c.position_noise_m**2, c.position_noise_m**2, c.velocity_noise_mps**2, c.velocity_noise_mps**2])
 
     # ---- step ---------------------------------------------------------------------------------
-    def clean(self, detections: list[Detection]) -> tuple[list[Detection], list[str]]:
-        """Drop non-finite and low-score detections and suppress duplicates (keep the best-scored)."""
+    def clean(self, detections: list[Detection], score_thresholds: Sequence[float] | None = None) -> tuple[list[Detection], list[str]]:
+        """Drop non-finite and low-score detections and suppress duplicates (keep the best-scored).
+        score_thresholds: one per detection, in place of config.score_threshold (the full
+        stack's near field); None: config.score_threshold for all."""
         events = []
-        finite = [d for d in detections if d.is_finite()]
+        if score_thresholds is None:
+            score_thresholds = [self.config.score_threshold] * len(detections)
+        elif len(score_thresholds) != len(detections):
+            raise ValueError(f"score_thresholds: {len(score_thresholds)} thresholds for {len(detections)} detections")
+        finite = [(d, t) for d, t in zip(detections, score_thresholds) if d.is_finite()]
         if len(finite) < len(detections):
             events.append(f"dropped_non_finite_detections:{len(detections) - len(finite)}")
         kept: list[Detection] = []
-        for d in sorted((d for d in finite if d.score >= self.config.score_threshold), key=lambda d: -d.score):
+        for d in sorted((d for d, t in finite if d.score >= t), key=lambda d: -d.score):
             if any(np.hypot(d.x - k.x, d.y - k.y) < self.config.duplicate_radius_m for k in kept):
                 events.append("suppressed_duplicate_detection")
                 continue
             kept.append(d)
         return kept, events
 
-    def step(self, state: TrackerState, detections: list[Detection], dt_s: float) -> tuple[TrackerState, TrackerReport]:
+    def step(self, state: TrackerState, detections: list[Detection], dt_s: float,
+             score_thresholds: Sequence[float] | None = None) -> tuple[TrackerState, TrackerReport]:
+        """One frame: detections (world frame) in, the new state and what happened out;
+        score_thresholds as in clean()."""
         cfg = self.config
-        dets, events = self.clean(list(detections))
+        dets, events = self.clean(list(detections), score_thresholds)
         if not detections:
             events.append("no_detections")
         F, Q, R = self._F(dt_s), self._Q(dt_s), self._R()
