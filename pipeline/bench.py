@@ -99,6 +99,16 @@ def bench_ego_overlap_switch(scenario: str = "highway", seed: int = 361, steps: 
                         repeats, events=("overlaps the ego", "obstacle_moved_off_ego"))
 
 
+def bench_near_field_switch(scenario: str = "highway-dense", seed: int = 369, steps: int = 150, repeats: int = 2) -> dict:
+    """What the near-field threshold (`perception.near_range_m` = 15 m, stop 37) costs the
+    `full` step (`bench_switch`; the filter runs in the tracker stage, and the tracker gets the
+    near field's fainter detections too). `highway-dense` seed 369: stop 36's run of it began
+    with a car 9 m ahead scored under the far-field threshold; the frames with a detection kept
+    only for being near are counted."""
+    return bench_switch(("perception.near_range_m=0",), ("perception.near_range_m=15",), scenario, seed, steps,
+                        repeats, events=("near_field_detection",))
+
+
 MPC_PROBLEMS = Path(__file__).resolve().parent.parent / "results" / "mpc_bench" / "problems.pkl"
 MPC_RECORD_SCENARIOS = ("highway-dense", "merge", "roundabout", "intersection-left")
 MPC_KEYS = ("sqp_osqp_median_ms", "sqp_osqp_p95_ms", "ipopt_median_ms", "ipopt_p95_ms", "speedup_median", "speedup_p95",
@@ -166,6 +176,7 @@ def run_bench(out: Path, quick: bool = False) -> dict:
         result["crossing_switch"] = bench_crossing_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["lane_change_switches"] = bench_lane_change_switches(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["ego_overlap_switch"] = bench_ego_overlap_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
+        result["near_field_switch"] = bench_near_field_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
     write_json(out / "bench.json", result)
     (out / "bench.md").write_text(markdown(result))
     return result

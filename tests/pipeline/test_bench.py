@@ -3,7 +3,7 @@ assertions: bench, not tests)."""
 
 import numpy as np
 
-from pipeline.bench import bench_crossing_switch, bench_ego_overlap_switch, bench_lane_change_switches
+from pipeline.bench import bench_crossing_switch, bench_ego_overlap_switch, bench_lane_change_switches, bench_near_field_switch
 
 
 def test_crossing_switch_case_reports_both_settings():
@@ -31,3 +31,12 @@ def test_ego_overlap_switch_case_counts_the_frames_the_switch_acted_on():
     # With the switch on no input reaches the MPC overlapping the ego; the counts are whole frames.
     assert out["on_frames_with:overlaps the ego"] == 0
     assert all(0 <= out[f"{k}_frames_with:{t}"] <= 3 for k in ("off", "on") for t in ("overlaps the ego", "obstacle_moved_off_ego"))
+
+
+def test_near_field_switch_case_counts_the_frames_the_near_field_kept_a_detection():
+    out = bench_near_field_switch(steps=4, repeats=1)
+    assert out["scenario"] == "highway-dense" and out["seed"] == 369 and out["frames_each"] == 4
+    assert 0 < out["on_tracker_median_ms"] <= out["on_tracker_p95_ms"]
+    # Off, nothing is kept for being near; on, the car 9 m ahead is (scored under 0.3 from frame 0).
+    assert out["off_frames_with:near_field_detection"] == 0
+    assert 1 <= out["on_frames_with:near_field_detection"] <= 4

@@ -9,7 +9,8 @@ import pytest
 
 from perception.inference import Detections
 from pipeline.evaluate import load_stack_config
-from pipeline.full_stack import FeedbackConfig, FullStackAgent, clear_ego_overlap, detections_to_world, snap_to_lane_centres, tracks_to_obstacles
+from pipeline.full_stack import (FeedbackConfig, FullStackAgent, clear_ego_overlap, detections_to_world, near_field_thresholds,
+                                 snap_to_lane_centres, tracks_to_obstacles)
 from pipeline.results import episode_summary
 from pipeline.tracker import Detection, Tracker, TrackerState
 from planner.mpc import MpcPlanner
@@ -512,3 +513,77 @@ def test_a_perceived_car_inside_the_ego_is_moved_out_not_braked_for():
     assert episode_summary(record)["events"].get("obstacle_moved_off_ego", 0) >= 3
     record, _ = run("perception.clear_ego_overlap=false")
     assert sum(f.status == "invalid_input" for f in record.frames) >= 3
+
+
+def test_near_field_thresholds_by_distance_to_the_ego():
+    dets = [Detection(x=x, y=y, yaw=0.0, vx=0.0, vy=0.0, length=4.5, width=2.0, score=0.25)
+            for x, y in [(100.0, 9.0), (100.0, 20.0), (110.0, 0.0), (115.1, 0.0), (np.nan, 0.0)]]
+    ego_xy = np.array([100.0, 0.0])
+    assert near_field_thresholds(dets, ego_xy, 15.0, 0.2, 0.35) == [0.2, 0.35, 0.2, 0.35, 0.35]
+    assert near_field_thresholds(dets, ego_xy, 0.0, 0.2, 0.35) == [0.35] * 5  # off
+
+
+def test_the_tracker_and_the_lane_snap_take_one_threshold_per_detection():
+    from highway_env.road.road import RoadNetwork
+
+    from sims.roads import RoadMap
+
+    faint = Detection(x=10.0, y=0.3, yaw=0.0, vx=20.0, vy=0.0, length=4.5, width=2.0, score=0.25)
+    far = dataclasses.replace(faint, x=60.0)
+    tracker = Tracker(load_stack_config(None, ()).tracker)  # score_threshold 0.35
+    kept, _ = tracker.clean([faint, far], [0.2, 0.35])
+    assert kept == [faint]
+    assert tracker.clean([faint, far])[0] == []  # the config's threshold for all
+    with pytest.raises(ValueError, match="2 thresholds for 1 detections"):
+        tracker.clean([faint], [0.2, 0.35])
+    road = RoadMap(RoadNetwork.straight_road_network(lanes=3, length=1000.0))  # centres y = 0, 4, 8
+    snapped, left = snap_to_lane_centres([faint, far], road, 2.0, [0.2, 0.35])
+    assert snapped.y != faint.y and left == far
+
+
+@pytest.mark.parametrize("key, value", [("near_range_m", -1.0), ("near_range_m", float("nan")), ("near_score_threshold", 1.5)])
+def test_near_field_settings_are_checked(key, value):
+    with pytest.raises(ValueError, match=f"perception.{key}"):
+        dataclasses.replace(load_stack_config(None, ()).perception, **{key: value})
+
+
+def test_the_detector_keeps_from_the_lower_threshold_only_with_the_near_field_on():
+    pc = load_stack_config(None, ()).perception
+    assert pc.near_range_m == 0 and pc.detector_score_threshold() == pc.score_threshold
+    assert dataclasses.replace(pc, near_range_m=15.0, near_score_threshold=0.2).detector_score_threshold() == 0.2
+    assert dataclasses.replace(pc, near_range_m=15.0, near_score_threshold=0.5).detector_score_threshold() == pc.score_threshold
+
+
+def test_a_faint_car_near_the_ego_reaches_the_planner_only_with_the_near_field_on():
+    """The script reports a car 10 m ahead and one 30 m ahead, both at score 0.25 (under the
+    perception's 0.3 and the tracker's 0.35). With perception.near_range_m = 15 the near one is
+    tracked and planned around, the far one stays out; off, neither reaches the planner."""
+    class Faint(ScriptedPerception):
+        def step(self, *args):
+            dets = super().step(*args)
+            dets = dataclasses.replace(dets, boxes=np.vstack([dets.boxes] * 2), trajectories=np.concatenate([dets.trajectories] * 2),
+                                       mode_probs=np.vstack([dets.mode_probs] * 2))
+            dets.boxes[:, :2] = [[10.0, 0.0], [30.0, 0.0]]
+            dets.boxes[:, 7] = 25.0
+            dets.boxes[:, 9] = 0.25
+            return dets
+
+    def run(*overrides):
+        config = load_stack_config(None, ("mpc.solver.compile_functions=false", *overrides))
+        agent = FullStackAgent("full", Faint(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
+        seen = []
+
+        def plan(inp, *a, _plan=agent.planner.plan, **k):
+            seen.append(inp)
+            return _plan(inp, *a, **k)
+
+        agent.planner.plan = plan
+        record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=4)
+        return record, seen
+
+    record, seen = run("perception.near_range_m=15")
+    ahead = [ob.x - inp.ego.x for inp in seen for ob in inp.obstacles]
+    assert ahead and all(5.0 < d < 15.0 for d in ahead)  # the near car, never the far one
+    assert episode_summary(record)["events"].get("near_field_detection", 0) >= 4
+    _, seen = run()
+    assert all(not inp.obstacles for inp in seen)
