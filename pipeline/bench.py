@@ -102,9 +102,9 @@ def bench_ego_overlap_switch(scenario: str = "highway", seed: int = 361, steps: 
 def bench_near_field_switch(scenario: str = "highway-dense", seed: int = 369, steps: int = 150, repeats: int = 2) -> dict:
     """What the near-field threshold (`perception.near_range_m` = 15 m, stop 37) costs the
     `full` step (`bench_switch`; the filter runs in the tracker stage, and the tracker gets the
-    near field's fainter detections too). `highway-dense` seed 369: stop 36's run of it began
-    with a car 9 m ahead scored under the far-field threshold; the frames with a detection kept
-    only for being near are counted."""
+    near field's fainter detections too). `highway-dense` seed 369: stop 36's run of it crashed
+    after a car 9 m ahead the detector scored under the far-field threshold; the frames with a
+    detection offered to the tracker only for being near are counted."""
     return bench_switch(("perception.near_range_m=0",), ("perception.near_range_m=15",), scenario, seed, steps,
                         repeats, events=("near_field_detection",))
 

@@ -92,7 +92,9 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
     min_score (one for all, or one per detection) are left as they are (the tracker ignores
     them: no lane search for them)."""
     out = []
-    min_scores = np.broadcast_to(np.asarray(min_score, dtype=float), (len(detections),))
+    min_scores = [float(min_score)] * len(detections) if np.isscalar(min_score) else list(min_score)
+    if len(min_scores) != len(detections):
+        raise ValueError(f"min_score: {len(min_scores)} thresholds for {len(detections)} detections")
     for det, floor in zip(detections, min_scores):
         if not det.is_finite() or det.score < floor:  # the tracker drops it
             out.append(det)
@@ -110,15 +112,12 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
     return out
 
 
-def near_field_thresholds(detections: list[Detection], ego_xy, near_range_m: float, near_threshold: float,
-                          threshold: float) -> list[float]:
-    """The score each detection is kept from: near_threshold for a centre within near_range_m
-    [m] of ego_xy (world frame, as the detections), threshold for the others (all of them when
-    near_range_m is 0). A non-finite centre is not near."""
-    if near_range_m <= 0:
-        return [threshold] * len(detections)
+def near_the_ego(detections: list[Detection], ego_xy, range_m: float) -> list[bool]:
+    """Whether each detection's centre is within range_m [m] of ego_xy (world frame, as the
+    detections): the near field of `PerceptionStackConfig.near_range_m`, a circle, so cars
+    beside and behind the ego are in it too. A non-finite centre is not near."""
     ex, ey = float(ego_xy[0]), float(ego_xy[1])
-    return [near_threshold if math.hypot(d.x - ex, d.y - ey) <= near_range_m else threshold for d in detections]
+    return [bool(math.hypot(d.x - ex, d.y - ey) <= range_m) for d in detections]
 
 
 def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
@@ -375,14 +374,16 @@ class FullStackAgent(PlannerAgent):
         tracker_thresholds = None
         if pc.near_range_m > 0 and detections:
             # The perception kept everything from the lower of the two thresholds
-            # (PerceptionStackConfig.detector_score_threshold); the far field's is applied here.
-            near = (pc.near_range_m, pc.near_score_threshold)
-            floors = near_field_thresholds(detections, obs.ego.position, *near, pc.score_threshold)
-            detections = [d for d, floor in zip(detections, floors) if not d.score < floor]
-            tracker_thresholds = near_field_thresholds(detections, obs.ego.position, *near, self.tracker.config.score_threshold)
-            # Each detection the tracker takes only for being near: the phantom count's numerator.
-            events.extend("near_field_detection" for d, floor in zip(detections, tracker_thresholds)
-                          if floor <= d.score < self.tracker.config.score_threshold)
+            # (PerceptionStackConfig.detector_score_threshold); each side's is applied here.
+            near = near_the_ego(detections, obs.ego.position, pc.near_range_m)
+            # `not <`: a NaN score passes, for the tracker to drop and count as non-finite.
+            kept = [not d.score < (pc.near_score_threshold if n else pc.score_threshold) for d, n in zip(detections, near)]
+            detections = [d for d, k in zip(detections, kept) if k]
+            far_floor = self.tracker.config.score_threshold
+            tracker_thresholds = [pc.near_score_threshold if n else far_floor for n, k in zip(near, kept) if k]
+            # Each detection offered to the tracker only for being near (it may still be a
+            # duplicate there): the near field's share of what the tracker sees.
+            events.extend("near_field_detection" for d, floor in zip(detections, tracker_thresholds) if floor <= d.score < far_floor)
         if pc.lane_snap_m > 0 and detections:
             min_score = self.tracker.config.score_threshold if tracker_thresholds is None else tracker_thresholds
             detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m, min_score)

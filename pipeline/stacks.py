@@ -71,7 +71,8 @@ FORECAST_SOURCES = ("perception", "tracker", "anchored", "lane")
 @dataclass(frozen=True)
 class PerceptionStackConfig:
     """checkpoint: the FlowAD model (relative paths are from the repository root);
-    score_threshold: detections below are dropped; feedback: feed the executed ego poses to the
+    score_threshold: detections below are dropped (outside the near field, when near_range_m
+    is on; below); feedback: feed the executed ego poses to the
     partition (False: fixed start point and sizes, the ablation); threads: torch CPU threads."""
 
     checkpoint: str = "checkpoints/flowad/model.pt"
@@ -127,12 +128,15 @@ class PerceptionStackConfig:
     # "Measured results", stop 36).
     # The `learned` and `hybrid` stacks, which share this perception, get it too (not measured).
     clear_ego_overlap: bool = True
-    # Near field [m]: detections whose centre is within near_range_m of the ego's centre are
-    # kept from near_score_threshold up, by this stack's filter and by the tracker (whose own
-    # tracker.score_threshold stays for the rest); 0 = off. The detector scores cars 6-12 m
-    # ahead lower than farther ones (stop 36: a car 9 m ahead at 0.22-0.29 every frame until
-    # 5.6 m, the start of two highway-dense crashes), and a car that close is the one the plan
-    # cannot miss; a phantom there costs a brake, a miss a collision.
+    # Near field [m]: detections whose centre is within near_range_m of the ego's centre (a
+    # circle: beside and behind the ego too) are kept from near_score_threshold up, by this
+    # stack's filter and by the tracker, in place of score_threshold and tracker.score_threshold
+    # (which stay for the rest; a near_score_threshold above them makes the near field stricter
+    # instead); 0 = off. Stop 36's two highway-dense crashes of `full` (seeds 369, 372) began with
+    # a car 9 m ahead that the detector found every frame at 0.22-0.29 until 5.6 m, and the
+    # planner's boxes covered 81-83 % of the cars 6-12 m ahead in the ego's lane against 95-99 % at
+    # 12-40 m; a car that close is the one the plan cannot miss. A phantom there costs a brake.
+    # The `learned` and `hybrid` stacks, which share this perception, get it too.
     near_range_m: float = 0.0
     near_score_threshold: float = 0.2
 

@@ -9,7 +9,7 @@ import pytest
 
 from perception.inference import Detections
 from pipeline.evaluate import load_stack_config
-from pipeline.full_stack import (FeedbackConfig, FullStackAgent, clear_ego_overlap, detections_to_world, near_field_thresholds,
+from pipeline.full_stack import (FeedbackConfig, FullStackAgent, clear_ego_overlap, detections_to_world, near_the_ego,
                                  snap_to_lane_centres, tracks_to_obstacles)
 from pipeline.results import episode_summary
 from pipeline.tracker import Detection, Tracker, TrackerState
@@ -515,12 +515,10 @@ def test_a_perceived_car_inside_the_ego_is_moved_out_not_braked_for():
     assert sum(f.status == "invalid_input" for f in record.frames) >= 3
 
 
-def test_near_field_thresholds_by_distance_to_the_ego():
+def test_the_near_field_is_a_circle_around_the_ego():
     dets = [Detection(x=x, y=y, yaw=0.0, vx=0.0, vy=0.0, length=4.5, width=2.0, score=0.25)
-            for x, y in [(100.0, 9.0), (100.0, 20.0), (110.0, 0.0), (115.1, 0.0), (np.nan, 0.0)]]
-    ego_xy = np.array([100.0, 0.0])
-    assert near_field_thresholds(dets, ego_xy, 15.0, 0.2, 0.35) == [0.2, 0.35, 0.2, 0.35, 0.35]
-    assert near_field_thresholds(dets, ego_xy, 0.0, 0.2, 0.35) == [0.35] * 5  # off
+            for x, y in [(100.0, 9.0), (100.0, 20.0), (110.0, 0.0), (115.1, 0.0), (85.5, 0.0), (np.nan, 0.0)]]
+    assert near_the_ego(dets, np.array([100.0, 0.0]), 15.0) == [True, False, True, False, True, False]
 
 
 def test_the_tracker_and_the_lane_snap_take_one_threshold_per_detection():
@@ -531,12 +529,13 @@ def test_the_tracker_and_the_lane_snap_take_one_threshold_per_detection():
     faint = Detection(x=10.0, y=0.3, yaw=0.0, vx=20.0, vy=0.0, length=4.5, width=2.0, score=0.25)
     far = dataclasses.replace(faint, x=60.0)
     tracker = Tracker(load_stack_config(None, ()).tracker)  # score_threshold 0.35
+    road = RoadMap(RoadNetwork.straight_road_network(lanes=3, length=1000.0))  # centres y = 0, 4, 8
     kept, _ = tracker.clean([faint, far], [0.2, 0.35])
     assert kept == [faint]
     assert tracker.clean([faint, far])[0] == []  # the config's threshold for all
-    with pytest.raises(ValueError, match="2 thresholds for 1 detections"):
-        tracker.clean([faint], [0.2, 0.35])
-    road = RoadMap(RoadNetwork.straight_road_network(lanes=3, length=1000.0))  # centres y = 0, 4, 8
+    for wrong in (tracker.clean, lambda d, t: snap_to_lane_centres(d, road, 2.0, t)):
+        with pytest.raises(ValueError, match="2 thresholds for 1 detections"):
+            wrong([faint], [0.2, 0.35])
     snapped, left = snap_to_lane_centres([faint, far], road, 2.0, [0.2, 0.35])
     assert snapped.y != faint.y and left == far
 
@@ -555,17 +554,19 @@ def test_the_detector_keeps_from_the_lower_threshold_only_with_the_near_field_on
 
 
 def test_a_faint_car_near_the_ego_reaches_the_planner_only_with_the_near_field_on():
-    """The script reports a car 10 m ahead and one 30 m ahead, both at score 0.25 (under the
-    perception's 0.3 and the tracker's 0.35). With perception.near_range_m = 15 the near one is
-    tracked and planned around, the far one stays out; off, neither reaches the planner."""
+    """The script reports a car 10 m ahead and one 30 m ahead at score 0.25 (under the
+    perception's 0.3 and the tracker's 0.35), and one 50 m ahead at 0.32 (which the perception
+    keeps and the tracker drops). With perception.near_range_m = 15 the near one is tracked and
+    planned around, the far ones stay out, and each frame counts one near-field detection; off,
+    none reaches the planner."""
     class Faint(ScriptedPerception):
         def step(self, *args):
             dets = super().step(*args)
-            dets = dataclasses.replace(dets, boxes=np.vstack([dets.boxes] * 2), trajectories=np.concatenate([dets.trajectories] * 2),
-                                       mode_probs=np.vstack([dets.mode_probs] * 2))
-            dets.boxes[:, :2] = [[10.0, 0.0], [30.0, 0.0]]
+            dets = dataclasses.replace(dets, boxes=np.vstack([dets.boxes] * 3), trajectories=np.concatenate([dets.trajectories] * 3),
+                                       mode_probs=np.vstack([dets.mode_probs] * 3))
+            dets.boxes[:, :2] = [[10.0, 0.0], [30.0, 0.0], [50.0, 0.0]]
             dets.boxes[:, 7] = 25.0
-            dets.boxes[:, 9] = 0.25
+            dets.boxes[:, 9] = [0.25, 0.25, 0.32]
             return dets
 
     def run(*overrides):
@@ -583,7 +584,7 @@ def test_a_faint_car_near_the_ego_reaches_the_planner_only_with_the_near_field_o
 
     record, seen = run("perception.near_range_m=15")
     ahead = [ob.x - inp.ego.x for inp in seen for ob in inp.obstacles]
-    assert ahead and all(5.0 < d < 15.0 for d in ahead)  # the near car, never the far one
-    assert episode_summary(record)["events"].get("near_field_detection", 0) >= 4
+    assert ahead and all(5.0 < d < 15.0 for d in ahead)  # the near car, never the far ones
+    assert episode_summary(record)["events"].get("near_field_detection", 0) == 4
     _, seen = run()
-    assert all(not inp.obstacles for inp in seen)
+    assert len(seen) == 4 and all(not inp.obstacles for inp in seen)
