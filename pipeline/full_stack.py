@@ -112,12 +112,22 @@ def snap_to_lane_centres(detections: list[Detection], road, max_offset_m: float,
     return out
 
 
-def near_the_ego(detections: list[Detection], ego_xy, range_m: float) -> list[bool]:
-    """Whether each detection's centre is within range_m [m] of ego_xy (world frame, as the
-    detections): the near field of `PerceptionStackConfig.near_range_m`, a circle, so cars
-    beside and behind the ego are in it too. A non-finite centre is not near."""
-    ex, ey = float(ego_xy[0]), float(ego_xy[1])
-    return [bool(math.hypot(d.x - ex, d.y - ey) <= range_m) for d in detections]
+def near_the_ego(detections: list[Detection], ego, range_m: float, zone: str = "ahead", half_width_m: float = 2.0) -> list[bool]:
+    """Whether each detection's centre is in the near field of `PerceptionStackConfig.near_zone`:
+    "ahead", the corridor 0..range_m [m] ahead along the ego's heading and half_width_m [m] to
+    either side of its centre line; "circle", within range_m of the ego's centre (beside and
+    behind it too). ego: the pose (x, y [m], heading [rad]) the detections' world frame is
+    about. A non-finite centre is not near."""
+    c, s = math.cos(ego.heading), math.sin(ego.heading)
+    out = []
+    for d in detections:
+        dx, dy = d.x - ego.x, d.y - ego.y
+        if zone == "circle":
+            out.append(bool(math.hypot(dx, dy) <= range_m))
+        else:
+            ahead, side = c * dx + s * dy, -s * dx + c * dy
+            out.append(bool(0.0 <= ahead <= range_m and abs(side) <= half_width_m))
+    return out
 
 
 def tracks_to_obstacles(tracks, horizon_steps: int, dt_s: float, max_modes: int = 2, min_probability: float = 0.1,
@@ -375,7 +385,7 @@ class FullStackAgent(PlannerAgent):
         if pc.near_range_m > 0 and detections:
             # The perception kept everything from the lower of the two thresholds
             # (PerceptionStackConfig.detector_score_threshold); each side's is applied here.
-            near = near_the_ego(detections, obs.ego.position, pc.near_range_m)
+            near = near_the_ego(detections, obs.ego, pc.near_range_m, pc.near_zone, pc.near_half_width_m)
             # `not <`: a NaN score passes, for the tracker to drop and count as non-finite.
             kept = [not d.score < (pc.near_score_threshold if n else pc.score_threshold) for d, n in zip(detections, near)]
             detections = [d for d, k in zip(detections, kept) if k]

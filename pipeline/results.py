@@ -33,7 +33,9 @@ class ResultsError(ValueError):
 # per pixel).
 RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "settle_lane_changes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS,
                                "tracker": {"yaw_flip_correction": False, "report_first_frame": False},
-                               "mpc": {"hold_lane_change": False}, "perception": {"clear_ego_overlap": False, "near_range_m": 0.0, "near_score_threshold": 0.2}}
+                               "mpc": {"hold_lane_change": False},
+                               "perception": {"clear_ego_overlap": False, "near_range_m": 0.0, "near_score_threshold": 0.2,
+                                              "near_zone": "ahead", "near_half_width_m": 2.0}}
 
 
 def normalised_run_config(config: dict | None) -> dict | None:

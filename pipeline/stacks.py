@@ -66,6 +66,7 @@ def repo_path(path: str):
 
 
 FORECAST_SOURCES = ("perception", "tracker", "anchored", "lane")
+NEAR_ZONES = ("ahead", "circle")  # PerceptionStackConfig.near_zone
 
 
 @dataclass(frozen=True)
@@ -128,17 +129,24 @@ class PerceptionStackConfig:
     # "Measured results", stop 36).
     # The `learned` and `hybrid` stacks, which share this perception, get it too (not measured).
     clear_ego_overlap: bool = True
-    # Near field [m]: detections whose centre is within near_range_m of the ego's centre (a
-    # circle: beside and behind the ego too) are kept from near_score_threshold up, by this
-    # stack's filter and by the tracker, in place of score_threshold and tracker.score_threshold
-    # (which stay for the rest; a near_score_threshold above them makes the near field stricter
-    # instead); 0 = off. Stop 36's two highway-dense crashes of `full` (seeds 369, 372) began with
-    # a car 9 m ahead that the detector found every frame at 0.22-0.29 until 5.6 m, and the
-    # planner's boxes covered 81-83 % of the cars 6-12 m ahead in the ego's lane against 95-99 % at
-    # 12-40 m; a car that close is the one the plan cannot miss. A phantom there costs a brake.
+    # Near field [m]: detections whose centre is in the near field are kept from
+    # near_score_threshold up, by this stack's filter and by the tracker, in place of
+    # score_threshold and tracker.score_threshold (which stay for the rest; a near_score_threshold
+    # above them makes the near field stricter instead); near_range_m 0 = off. near_zone "ahead":
+    # the corridor near_range_m ahead along the ego's heading, near_half_width_m to either side of
+    # its centre line; "circle": within near_range_m of the ego's centre.
+    # Why: stop 36's two highway-dense crashes of `full` (seeds 369, 372) began with a car 9 m
+    # ahead that the detector found every frame at 0.22-0.29 until 5.6 m, and the planner's boxes
+    # covered 81-83 % of the cars 6-12 m ahead in the ego's lane against 95-99 % at 12-40 m.
+    # The circle (15 m, 0.2) was measured at stop 37 on seeds 375-384 (80 episodes, pre-registered):
+    # 5 crashed episodes against 4 without; the frames with a planner box within 15 m of the ego
+    # and 4 m from every car went from 12.6 % to 30.3 %, most beside the ego, and the ego braked
+    # to a crawl on the highway and was hit from the side (README, "Measured results").
     # The `learned` and `hybrid` stacks, which share this perception, get it too.
     near_range_m: float = 0.0
     near_score_threshold: float = 0.2
+    near_zone: str = "ahead"
+    near_half_width_m: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -147,6 +155,10 @@ class PerceptionStackConfig:
             raise ValueError(f"perception.near_score_threshold must be in [0, 1], got {self.near_score_threshold}")
         if not (math.isfinite(self.near_range_m) and self.near_range_m >= 0):
             raise ValueError(f"perception.near_range_m must be finite and >= 0, got {self.near_range_m}")
+        if self.near_zone not in NEAR_ZONES:
+            raise ValueError(f"perception.near_zone must be one of {', '.join(NEAR_ZONES)}, got {self.near_zone!r}")
+        if not (math.isfinite(self.near_half_width_m) and self.near_half_width_m > 0):
+            raise ValueError(f"perception.near_half_width_m must be finite and > 0, got {self.near_half_width_m}")
         if self.threads < 1:
             raise ValueError("perception.threads must be >= 1")
         if self.max_forecast_modes < 1:

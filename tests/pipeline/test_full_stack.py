@@ -515,10 +515,16 @@ def test_a_perceived_car_inside_the_ego_is_moved_out_not_braked_for():
     assert sum(f.status == "invalid_input" for f in record.frames) >= 3
 
 
-def test_the_near_field_is_a_circle_around_the_ego():
+def test_the_near_field_is_a_corridor_ahead_or_a_circle():
     dets = [Detection(x=x, y=y, yaw=0.0, vx=0.0, vy=0.0, length=4.5, width=2.0, score=0.25)
-            for x, y in [(100.0, 9.0), (100.0, 20.0), (110.0, 0.0), (115.1, 0.0), (85.5, 0.0), (np.nan, 0.0)]]
-    assert near_the_ego(dets, np.array([100.0, 0.0]), 15.0) == [True, False, True, False, True, False]
+            for x, y in [(100.0, 9.0), (100.0, 20.0), (110.0, 1.9), (115.1, 0.0), (85.5, 0.0), (np.nan, 0.0), (108.0, -2.1)]]
+    ego = EgoState(x=100.0, y=0.0, heading=0.0, speed=20.0)
+    assert near_the_ego(dets, ego, 15.0, "circle") == [True, False, True, False, True, False, True]
+    assert near_the_ego(dets, ego, 15.0, "ahead", 2.0) == [False, False, True, False, False, False, False]
+    # The corridor turns with the ego: heading north, 10 m north of it is ahead, 10 m east is not.
+    north = EgoState(x=0.0, y=0.0, heading=np.pi / 2, speed=20.0)
+    pair = [dataclasses.replace(dets[0], x=0.5, y=10.0), dataclasses.replace(dets[0], x=10.0, y=0.5)]
+    assert near_the_ego(pair, north, 15.0, "ahead", 2.0) == [True, False]
 
 
 def test_the_tracker_and_the_lane_snap_take_one_threshold_per_detection():
@@ -540,7 +546,8 @@ def test_the_tracker_and_the_lane_snap_take_one_threshold_per_detection():
     assert snapped.y != faint.y and left == far
 
 
-@pytest.mark.parametrize("key, value", [("near_range_m", -1.0), ("near_range_m", float("nan")), ("near_score_threshold", 1.5)])
+@pytest.mark.parametrize("key, value", [("near_range_m", -1.0), ("near_range_m", float("nan")), ("near_score_threshold", 1.5),
+                                        ("near_zone", "cone"), ("near_half_width_m", 0.0)])
 def test_near_field_settings_are_checked(key, value):
     with pytest.raises(ValueError, match=f"perception.{key}"):
         dataclasses.replace(load_stack_config(None, ()).perception, **{key: value})
