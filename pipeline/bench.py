@@ -17,6 +17,25 @@ def _stats(values_ms: list[float]) -> tuple[float, float]:
     return float(np.median(arr)), float(np.percentile(arr, 95))
 
 
+def machine_description() -> dict:
+    """What the timings depend on beside the code: the CPU's model (platform.processor() is
+    empty on Linux, so /proc/cpuinfo's), its core count, and the instruction set torch's kernels
+    use (AVX2 or AVX512): stop 36's and 37's machine, an AMD EPYC with AVX2, ran the same
+    perception forward about 4x slower than stops 24-30 had measured."""
+    import os
+
+    import torch
+
+    model = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return {"platform": platform.platform(), "processor": model, "cpu_count": os.cpu_count(),
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads()}
+
+
 def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, steps: int = 150) -> dict:
     """Per-frame stack latency and simulator step time from one real closed-loop episode."""
     from pipeline.evaluate import load_stack_config
@@ -147,7 +166,7 @@ def bench_mpc(quick: bool = False, problems_path: Path | None = None) -> dict:
 def run_bench(out: Path, quick: bool = False) -> dict:
 
     out.mkdir(parents=True, exist_ok=True)
-    result: dict = {"machine": {"platform": platform.platform(), "processor": platform.processor()}, "versions": package_versions()}
+    result: dict = {"machine": machine_description(), "versions": package_versions()}
     from benchmarks.camera_bench import run_camera_bench
     from sims.camera import CameraRigConfig
 

@@ -3,7 +3,8 @@ assertions: bench, not tests)."""
 
 import numpy as np
 
-from pipeline.bench import bench_crossing_switch, bench_ego_overlap_switch, bench_lane_change_switches, bench_near_field_switch
+from pipeline.bench import (bench_crossing_switch, bench_ego_overlap_switch, bench_lane_change_switches, bench_near_field_switch,
+                            machine_description)
 
 
 def test_crossing_switch_case_reports_both_settings():
@@ -39,3 +40,11 @@ def test_near_field_switch_case_counts_the_frames_the_near_field_kept_a_detectio
     assert 0 < out["on_tracker_median_ms"] <= out["on_tracker_p95_ms"]
     # On, a detection scored in [0.2, 0.35) within 15 m reaches the tracker in the first frames.
     assert out["frames_off"] == 4 and 1 <= out["on_frames_with:near_field_detection"] <= 4
+
+
+def test_the_bench_names_the_machine_it_timed():
+    import torch
+
+    machine = machine_description()
+    assert machine["cpu_count"] >= 1 and machine["processor"] is not None
+    assert machine["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
