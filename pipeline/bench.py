@@ -33,7 +33,7 @@ def machine_description() -> dict:
     except OSError:
         pass
     return {"platform": platform.platform(), "processor": model, "cpu_count": os.cpu_count(),
-            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads()}
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 def bench_closed_loop(stack: str, scenario: str = "highway", seed: int = 0, steps: int = 150) -> dict:
