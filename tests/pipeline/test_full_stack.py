@@ -482,6 +482,22 @@ def test_a_box_overlapping_the_ego_gives_up_its_inflation_then_moves_out():
     assert clear_ego_overlap(_obstacle(5.2, 0.0), ego).length == pytest.approx(6.0)
 
 
+def _run_scripted(perception, *overrides, steps: int = 4):
+    """`highway` seed 0 for `steps` frames with `full` on a scripted perception and the config
+    overrides; returns the record and every PlanningInput the MPC got."""
+    config = load_stack_config(None, ("mpc.solver.compile_functions=false", *overrides))
+    agent = FullStackAgent("full", perception, MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
+    seen = []
+
+    def plan(inp, *a, _plan=agent.planner.plan, **k):
+        seen.append(inp)
+        return _plan(inp, *a, **k)
+
+    agent.planner.plan = plan
+    record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=steps)
+    return record, seen
+
+
 def test_a_perceived_car_inside_the_ego_is_moved_out_not_braked_for():
     """The scripted car sits 4 m ahead of the ego's centre, 5 m long: 1 m inside its front.
     With perception.clear_ego_overlap (the default) the planner gets it moved out and plans;
@@ -494,17 +510,7 @@ def test_a_perceived_car_inside_the_ego_is_moved_out_not_braked_for():
             return dets
 
     def run(*overrides):
-        config = load_stack_config(None, ("mpc.solver.compile_functions=false", *overrides))
-        agent = FullStackAgent("full", Inside(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
-        seen = []
-
-        def plan(inp, *a, _plan=agent.planner.plan, **k):
-            seen.append(inp)
-            return _plan(inp, *a, **k)
-
-        agent.planner.plan = plan
-        record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=4)
-        return record, seen
+        return _run_scripted(Inside(), *overrides)
 
     record, seen = run()
     assert all(not _overlaps(inp.ego, ob) for inp in seen for ob in inp.obstacles)
@@ -577,17 +583,7 @@ def test_a_faint_car_near_the_ego_reaches_the_planner_only_with_the_near_field_o
             return dets
 
     def run(*overrides):
-        config = load_stack_config(None, ("mpc.solver.compile_functions=false", *overrides))
-        agent = FullStackAgent("full", Faint(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
-        seen = []
-
-        def plan(inp, *a, _plan=agent.planner.plan, **k):
-            seen.append(inp)
-            return _plan(inp, *a, **k)
-
-        agent.planner.plan = plan
-        record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=4)
-        return record, seen
+        return _run_scripted(Faint(), *overrides)
 
     record, seen = run("perception.near_range_m=15")
     ahead = [ob.x - inp.ego.x for inp in seen for ob in inp.obstacles]
