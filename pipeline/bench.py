@@ -21,7 +21,7 @@ def machine_description() -> dict:
     """What the timings depend on beside the code: the CPU's model (platform.processor() is
     empty on Linux, so /proc/cpuinfo's), its core count, and the instruction set torch's kernels
     use (AVX2 or AVX512): stop 36's and 37's machine, an AMD EPYC with AVX2, ran the same
-    perception forward about 4x slower than stops 24-30 had measured."""
+    perception forward 3-4x slower than stops 24-30 had measured (egoflow bench)."""
     import os
 
     import torch

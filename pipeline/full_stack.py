@@ -383,17 +383,15 @@ class FullStackAgent(PlannerAgent):
         pc = self.config.perception
         tracker_thresholds = None
         if pc.near_range_m > 0 and detections:
-            # The perception kept everything from the lower of the two thresholds
-            # (PerceptionStackConfig.detector_score_threshold); each side's is applied here.
+            # The perception kept everything from the near field's threshold
+            # (PerceptionStackConfig.detector_score_threshold); a far detection must still pass
+            # both its own threshold and the tracker's, so the tracker gets the higher of the two.
+            far_floor = max(pc.score_threshold, self.tracker.config.score_threshold)
             near = near_the_ego(detections, obs.ego, pc.near_range_m, pc.near_zone, pc.near_half_width_m)
-            # `not <`: a NaN score passes, for the tracker to drop and count as non-finite.
-            kept = [not d.score < (pc.near_score_threshold if n else pc.score_threshold) for d, n in zip(detections, near)]
-            detections = [d for d, k in zip(detections, kept) if k]
-            far_floor = self.tracker.config.score_threshold
-            tracker_thresholds = [pc.near_score_threshold if n else far_floor for n, k in zip(near, kept) if k]
+            tracker_thresholds = [pc.near_score_threshold if n else far_floor for n in near]
             # Each detection offered to the tracker only for being near (it may still be a
             # duplicate there): the near field's share of what the tracker sees.
-            events.extend("near_field_detection" for d, floor in zip(detections, tracker_thresholds) if floor <= d.score < far_floor)
+            events.extend("near_field_detection" for d, n in zip(detections, near) if n and pc.near_score_threshold <= d.score < far_floor)
         if pc.lane_snap_m > 0 and detections:
             min_score = self.tracker.config.score_threshold if tracker_thresholds is None else tracker_thresholds
             detections = snap_to_lane_centres(detections, obs.road, pc.lane_snap_m, min_score)

@@ -73,7 +73,7 @@ NEAR_ZONES = ("ahead", "circle")  # PerceptionStackConfig.near_zone
 class PerceptionStackConfig:
     """checkpoint: the FlowAD model (relative paths are from the repository root);
     score_threshold: detections below are dropped (outside the near field, when near_range_m
-    is on; below); feedback: feed the executed ego poses to the
+    is on: see below); feedback: feed the executed ego poses to the
     partition (False: fixed start point and sizes, the ablation); threads: torch CPU threads."""
 
     checkpoint: str = "checkpoints/flowad/model.pt"
@@ -141,7 +141,9 @@ class PerceptionStackConfig:
     # The circle (15 m, 0.2) was measured at stop 37 on seeds 375-384 (80 episodes, pre-registered):
     # 5 crashed episodes against 4 without; the frames with a planner box within 15 m of the ego
     # and 4 m from every car went from 12.6 % to 30.3 %, most beside the ego, and the ego braked
-    # to a crawl on the highway and was hit from the side (README, "Measured results").
+    # to a crawl on the highway and was hit from the side. The corridor ahead (15 m, 2 m to either
+    # side), designed on those runs and measured on seeds 400-409: 6 against 2, every extra crash
+    # at a junction or the roundabout (README, "Measured results"). Hence off by default.
     # The `learned` and `hybrid` stacks, which share this perception, get it too.
     near_range_m: float = 0.0
     near_score_threshold: float = 0.2

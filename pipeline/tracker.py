@@ -104,9 +104,9 @@ class TrackerConfig:
     """gate_m: largest centre distance for a match [m] (or, with use_mahalanobis, the chi-square
     gate on the 2-D position innovation); min_hits: matches before a track is reported;
     max_age: frames a track coasts unmatched before it dies (coast_by_hits: at most as many as it
-    was matched); score_threshold: detections below
-    are ignored (unless step() is given one threshold per detection: the full stack's near field); duplicate_radius_m: detections closer than this to a higher-scored one are
-    duplicates; measure_velocity: the detections' velocities are measurements too (False: after
+    was matched); score_threshold: detections below are ignored (unless step() is given one
+    threshold per detection: the full stack's near field); duplicate_radius_m: detections closer
+    than this to a higher-scored one are duplicates; measure_velocity: the detections' velocities are measurements too (False: after
     a track's birth, which starts from the detection's velocity with a wide prior -- or, for a
     detection without a measured velocity, restarts at the first one that has it -- the filter
     updates velocity from the positions alone); noises are standard deviations."""
