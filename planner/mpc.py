@@ -1123,13 +1123,28 @@ class MpcPlanner:
         # the ring, where braking was the answer. (On its own this changed no roundabout
         # outcome of seeds 0-9; yielding on the forecasts did, see `_yield_paths`.)
         edge_allowed = max(self._edge_excess(outcome.w), self.ESCAPE_EDGE_TOLERANCE_M) if outcome.ok else float("inf")
+        # Nor may it trade a plan clear of every likely forecast box for one through a box:
+        # `_avoid_planned_collision` would then replace it by a stop, solved from a guess
+        # whose basin (clear or through) differed between SQP and IPOPT and with the OSQP
+        # object's history. On the bench's recorded problems 88 and 90 both solvers' first
+        # plans were clear (within 1e-4 of each other), both escapes ran through a box, and
+        # SQP ended on the unsolved stopping guess at 62-73x IPOPT's objective (found in review).
+        must_clear = outcome.ok and self.config.stop_before_collision and self._planned_hit(nlp.unpack(outcome.w)[0], data) is None
+        refused: list[int] = []
         for off in (-data.lane_width_m, data.lane_width_m):
             w0 = nlp.project(nlp.tracking_guess(data, off), data)
             cand = self._solve(data, w0, None)
             spent += cand.solve_time_ms
             if cand.ok and (not best.ok or cand.objective < best.objective) and self._edge_excess(cand.w) <= edge_allowed:
-                best = cand
+                hit = self._planned_hit(nlp.unpack(cand.w)[0], data) if must_clear else None
+                if hit is None:
+                    best = cand
+                else:
+                    refused.append(hit[0])
         if best is outcome:
+            if refused:
+                note = f"escape plan through obstacle {refused[0]} not taken (the plan it would replace is clear)"
+                return dataclasses.replace(outcome, reason="; ".join(r for r in (outcome.reason, note) if r), solve_time_ms=spent)
             return dataclasses.replace(outcome, solve_time_ms=spent)
         note = "; ".join(r for r in (best.reason, "escape guess used") if r)
         return dataclasses.replace(best, reason=note, solve_time_ms=spent)

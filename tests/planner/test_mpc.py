@@ -296,6 +296,27 @@ def test_car_dead_ahead_on_the_centreline_is_not_a_saddle_trap(sqp_planner, ipop
     assert js <= 1.01 * ji, (js, ji)
 
 
+def test_an_escape_plan_through_a_box_does_not_replace_a_clear_plan():
+    """The car dead ahead above, with `_planned_hit` made to report every plan that leaves the
+    ego's line by more than 1 m as hitting a car (a car in the next lane, say) and the plan
+    on the line as clear: the escape's swerve would be the lower objective, but it may not
+    replace a clear plan (the stop guard after it would throw it away). The reason says so;
+    without the fake hit the same escape is taken."""
+    car = constant_velocity_obstacle(7, 30.0, 4.0, 20.0)
+    inp = _inp(ego=EgoState(0.0, 4.0, 0.0, 25.0), obstacles=[car])
+    free = MpcPlanner(make_config(time_budget_ms=1e4))
+    res_free = free.plan(inp)
+    assert "escape guess used" in res_free.stats.reason
+    assert np.max(np.abs(res_free.trajectory.y - 4.0)) > 1.0
+    ruled = MpcPlanner(make_config(time_budget_ms=1e4))
+    ruled._planned_hit = lambda X, data, likely_only=True: (9, 5) if np.max(np.abs(X[:, 1] - 4.0)) > 1.0 else None
+    res = ruled.plan(inp)
+    assert res.status in SOLVED
+    assert "escape guess used" not in res.stats.reason and "stopping plan" not in res.stats.reason
+    assert "escape plan through obstacle 9 not taken" in res.stats.reason
+    assert np.max(np.abs(res.trajectory.y - 4.0)) <= 1.0
+
+
 # -- lateral-acceleration limit ----------------------------------------------------------------
 
 
