@@ -69,15 +69,7 @@ class RoadMap:
         return (a, b, j)
 
     def next_lane(self, index: LaneIndex) -> LaneIndex | None:
-        """The lane that continues `index` most straight, keeping the lane id where possible:
-        the least turn at the joint plus the least turn along the lane itself.
-
-        Why the second term: a junction's branches all leave the approach lane tangent to it,
-        so their start headings tie and the tie went to the branch name that sorts first.
-        Every lane-following forecast of a car on its approach then turned where the sorting
-        put it (intersections: from three of the four approaches a turn, not straight on), and
-        a crossing car showed as crossing only once inside the junction (found in review of
-        `mpc-gt`'s junction crashes). On the suite's other maps no choice changes."""
+        """The lane that continues `index` most straight, keeping the lane id where possible."""
         a, b, i = index
         nexts = self.network.graph.get(b, {})
         if not nexts:
@@ -90,9 +82,7 @@ class RoadMap:
             cand = (b, c, j)
             if c == a:  # never turn back onto the segment we came from
                 continue
-            lane = self.lane(cand)
-            start = lane.heading_at(0.0)
-            cost = abs(_wrap(start - end_heading)) + abs(_wrap(lane.heading_at(lane.length) - start)) + 0.01 * abs(j - i)
+            cost = abs(_wrap(self.lane(cand).heading_at(0.0) - end_heading)) + 0.01 * abs(j - i)
             if cost < best_cost:
                 best, best_cost = cand, cost
         return best

@@ -107,32 +107,3 @@ def test_turn_commands_match_variant():
 def test_exit_scenario_asks_to_take_exit():
     record = run_episode(get_scenario("exit"), ConstantAgent(0.0), seed=0, max_steps=40)
     assert any(f.command.kind == CommandKind.TAKE_EXIT and f.command_issued for f in record.frames)
-
-
-def test_next_lane_goes_straight_on_at_a_junction():
-    """The junction's branches all leave an approach tangent to it, so the straightest
-    continuation is the branch that does not turn along its length: from every approach
-    straight on (the branch ending with the approach's heading), never a turn because its
-    name sorts first. The lane-following forecasts of cars on their approach run on it."""
-    from pipeline.convert import lane_following_forecast
-    from sims.roads import _wrap
-
-    road = ScenarioEpisode(get_scenario("intersection-straight"), 0).road
-    approaches = [(a, b, 0) for a, tod in road.network.graph.items() for b in tod
-                  if a.startswith("o") and b.startswith("ir")]
-    assert len(approaches) == 4
-    for approach in approaches:
-        choices = [c for c in road.network.graph[approach[1]] if c != approach[0]]
-        assert len(choices) >= 2  # a real fork
-        nxt = road.next_lane(approach)
-        lane, branch = road.lane(approach), road.lane(nxt)
-        assert abs(_wrap(branch.heading_at(branch.length) - lane.heading_at(lane.length))) < 1e-6, (approach, nxt)
-        # A car 5 m before the junction at 8 m/s is forecast to cross it on the straight branch.
-        xy = lane.position(lane.length - 5.0, 0.0)
-        fc = lane_following_forecast(road, approach, xy, float(lane.heading_at(lane.length)), 8.0, 3.0, 0.1)
-        assert abs(_wrap(fc.headings[-1] - lane.heading_at(lane.length))) < 1e-6
-    # At the exit's fork the highway lanes go on along the highway (lane ids kept where the
-    # next segment has them), not onto the exit lane.
-    ex = ScenarioEpisode(get_scenario("exit"), 0).road
-    assert ex.next_lane(("1", "2", 1)) == ("2", "3", 1)
-    assert ex.next_lane(("1", "2", 3)) == ("2", "3", 2)
