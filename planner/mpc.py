@@ -1129,7 +1129,12 @@ class MpcPlanner:
         # object's history. On the bench's recorded problems 88 and 90 both solvers' first
         # plans were clear (within 1e-4 of each other), both escapes ran through a box, and
         # SQP ended on the unsolved stopping guess at 62-73x IPOPT's objective (found in review).
-        must_clear = outcome.ok and self.config.stop_before_collision and self._planned_hit(nlp.unpack(outcome.w)[0], data) is None
+        # "Clear" with the boxes' corners: the plain test's superellipse sits inside the
+        # rectangle it stands for, and a plan that grazes a corner was kept as clear where the
+        # escape's swerve and the checks after it would have found a plan clear of the car
+        # (tests/planner/test_mpc.py::test_plan_holds_the_lane_change_where_the_current_lane_clears).
+        must_clear = (outcome.ok and self.config.stop_before_collision
+                      and self._planned_hit(nlp.unpack(outcome.w)[0], data, axes_scale=_SUPER) is None)
         refused: list[int] = []
         for off in (-data.lane_width_m, data.lane_width_m):
             w0 = nlp.project(nlp.tracking_guess(data, off), data)
@@ -1256,11 +1261,13 @@ class MpcPlanner:
         note = f"plan through obstacle {hit[0]} replaced by a stopping plan"
         return dataclasses.replace(cand, reason="; ".join(r for r in (cand.reason, note) if r), solve_time_ms=spent)
 
-    def _planned_hit(self, X: np.ndarray, data: ProblemData, *, likely_only: bool = True) -> tuple[int, int] | None:
+    def _planned_hit(self, X: np.ndarray, data: ProblemData, *, likely_only: bool = True,
+                     axes_scale: float = 1.0) -> tuple[int, int] | None:
         """(obstacle id, stage k >= 1) of the earliest planned position X[k] (X: (N+1, >= 2)
         states from now) inside an obstacle's forecast box (plain semi-axes, the NLP's
         superellipse), or None. likely_only: only forecasts with probability >=
-        YIELD_MIN_MODE_PROBABILITY, and every obstacle's first.
+        YIELD_MIN_MODE_PROBABILITY, and every obstacle's first. axes_scale: the superellipse's
+        semi-axes times this (`_SUPER`: through the box's corners, so it holds the whole box).
 
         The box is the keep-out's shape without margins: both cars' half-lengths along the
         obstacle's heading, their half-widths across it. That is the Minkowski sum only for
@@ -1279,7 +1286,8 @@ class MpcPlanner:
             d = pos - xy
             lon = np.cos(head) * d[:, 0] + np.sin(head) * d[:, 1]
             lat = -np.sin(head) * d[:, 0] + np.cos(head) * d[:, 1]
-            inside = np.flatnonzero((lon / data.slot_axes[j, 0]) ** 4 + (lat / data.slot_axes[j, 1]) ** 4 < 1.0)
+            a_lon, a_lat = axes_scale * data.slot_axes[j, 0], axes_scale * data.slot_axes[j, 1]
+            inside = np.flatnonzero((lon / a_lon) ** 4 + (lat / a_lat) ** 4 < 1.0)
             if inside.size and (first is None or inside[0] + 1 < first[1]):
                 first = (oid, int(inside[0]) + 1)
         return first

@@ -309,7 +309,7 @@ def test_an_escape_plan_through_a_box_does_not_replace_a_clear_plan():
     assert "escape guess used" in res_free.stats.reason
     assert np.max(np.abs(res_free.trajectory.y - 4.0)) > 1.0
     ruled = MpcPlanner(make_config(time_budget_ms=1e4))
-    ruled._planned_hit = lambda X, data, likely_only=True: (9, 5) if np.max(np.abs(X[:, 1] - 4.0)) > 1.0 else None
+    ruled._planned_hit = lambda X, data, **kw: (9, 5) if np.max(np.abs(X[:, 1] - 4.0)) > 1.0 else None
     res = ruled.plan(inp)
     assert res.status in SOLVED
     assert "escape guess used" not in res.stats.reason and "stopping plan" not in res.stats.reason
