@@ -1129,10 +1129,14 @@ class MpcPlanner:
         # object's history. On the bench's recorded problems 88 and 90 both solvers' first
         # plans were clear (within 1e-4 of each other), both escapes ran through a box, and
         # SQP ended on the unsolved stopping guess at 62-73x IPOPT's objective (found in review).
-        # "Clear" with the boxes' corners: the plain test's superellipse sits inside the
-        # rectangle it stands for, and a plan that grazes a corner was kept as clear where the
-        # escape's swerve and the checks after it would have found a plan clear of the car
-        # (tests/planner/test_mpc.py::test_plan_holds_the_lane_change_where_the_current_lane_clears).
+        # "Clear" with a margin: the plain test's superellipse (through the corners of the two
+        # cars' summed half-sizes) assumes both point the same way, and an ego yawed in a lane
+        # change reaches past it: in tests/planner/test_mpc.py::
+        # test_plan_holds_the_lane_change_where_the_current_lane_clears the first plan, yawed
+        # 0.23 rad, overlaps the car beside at stage 16 while the plain test calls it clear, and
+        # kept, it was not mended by the lane-change hold as the escape's plan had been. So the
+        # kept plan must clear the superellipse grown by 2**0.25 again (half-axes sqrt(2) x the
+        # summed half-sizes). On the bench's problems 88 and 90 the rule still acts.
         must_clear = (outcome.ok and self.config.stop_before_collision
                       and self._planned_hit(nlp.unpack(outcome.w)[0], data, axes_scale=_SUPER) is None)
         refused: list[int] = []
@@ -1267,7 +1271,7 @@ class MpcPlanner:
         states from now) inside an obstacle's forecast box (plain semi-axes, the NLP's
         superellipse), or None. likely_only: only forecasts with probability >=
         YIELD_MIN_MODE_PROBABILITY, and every obstacle's first. axes_scale: the superellipse's
-        semi-axes times this (`_SUPER`: through the box's corners, so it holds the whole box).
+        semi-axes (already through the summed box's corners) times this, a margin (`_escape`).
 
         The box is the keep-out's shape without margins: both cars' half-lengths along the
         obstacle's heading, their half-widths across it. That is the Minkowski sum only for
