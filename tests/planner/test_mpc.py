@@ -317,6 +317,24 @@ def test_an_escape_plan_through_a_box_does_not_replace_a_clear_plan():
     assert np.max(np.abs(res.trajectory.y - 4.0)) <= 1.0
 
 
+def test_planned_hit_axes_scale_grows_the_box_tested():
+    """A planned position 2.6 m beside a car's forecast (the plain superellipse's lateral
+    semi-axis is 2**0.25 x 2 m = 2.38 m for two 2 m wide cars) is clear by the plain test and
+    inside the grown one that the escape rule asks its kept plan to clear."""
+    from planner.mpc import _SUPER
+
+    car = constant_velocity_obstacle(7, 30.0, 4.0, 20.0)
+    planner = MpcPlanner(make_config(time_budget_ms=1e4))
+    planner.plan(_inp(ego=EgoState(0.0, 4.0, 0.0, 25.0), obstacles=[car]))
+    data = planner.last_problem
+    j = data.slot_keys.index((7, 0))
+    X = np.zeros((planner.nlp.n + 1, 4))
+    X[:, :2] = 1e4  # far from everything
+    X[11, :2] = data.slot_xy[10, j] + np.array([0.0, 2.6])  # the car heads along +x
+    assert planner._planned_hit(X, data) is None
+    assert planner._planned_hit(X, data, axes_scale=_SUPER) == (7, 11)
+
+
 # -- lateral-acceleration limit ----------------------------------------------------------------
 
 
