@@ -992,6 +992,10 @@ class SolveOutcome:
     reason: str = ""
     y: np.ndarray | None = field(default=None, repr=False)
 
+    def noted(self, note: str, solve_time_ms: float) -> SolveOutcome:
+        """This outcome with `note` appended to its reason and the given total solve time."""
+        return dataclasses.replace(self, reason="; ".join(r for r in (self.reason, note) if r), solve_time_ms=solve_time_ms)
+
 
 class MpcPlanner:
     """The MPC planner (implements planner.types.Planner). `MpcPlanner(config)`; `reset()`
@@ -1139,7 +1143,7 @@ class MpcPlanner:
         # summed half-sizes). On the bench's problems 88 and 90 the rule still acts.
         must_clear = (outcome.ok and self.config.stop_before_collision
                       and self._planned_hit(nlp.unpack(outcome.w)[0], data, axes_scale=_SUPER) is None)
-        refused: list[int] = []
+        refused: int | None = None  # the obstacle the first refused candidate runs through
         for off in (-data.lane_width_m, data.lane_width_m):
             w0 = nlp.project(nlp.tracking_guess(data, off), data)
             cand = self._solve(data, w0, None)
@@ -1148,15 +1152,13 @@ class MpcPlanner:
                 hit = self._planned_hit(nlp.unpack(cand.w)[0], data) if must_clear else None
                 if hit is None:
                     best = cand
-                else:
-                    refused.append(hit[0])
+                elif refused is None:
+                    refused = hit[0]
         if best is outcome:
-            if refused:
-                note = f"escape plan through obstacle {refused[0]} not taken (the plan it would replace is clear)"
-                return dataclasses.replace(outcome, reason="; ".join(r for r in (outcome.reason, note) if r), solve_time_ms=spent)
+            if refused is not None:
+                return outcome.noted(f"escape plan through obstacle {refused} not taken (the plan it would replace is clear)", spent)
             return dataclasses.replace(outcome, solve_time_ms=spent)
-        note = "; ".join(r for r in (best.reason, "escape guess used") if r)
-        return dataclasses.replace(best, reason=note, solve_time_ms=spent)
+        return best.noted("escape guess used", spent)
 
     def _hold_turn_limit(self, data: ProblemData, outcome: SolveOutcome) -> tuple[ProblemData, SolveOutcome]:
         """Re-solve once where the plan turns harder than limits.lateral_accel_max_mps2 at its
@@ -1183,11 +1185,9 @@ class MpcPlanner:
         cand = self._solve(tight, nlp.project(U, tight), outcome.y)
         spent = outcome.solve_time_ms + cand.solve_time_ms
         if cand.ok and self._obstacle_slack(cand.w) <= self._obstacle_slack(outcome.w) + self.ESCAPE_SLACK:
-            note = "; ".join(r for r in (cand.reason, "re-solved with the steering box at the plan's speeds") if r)
-            return tight, dataclasses.replace(cand, reason=note, solve_time_ms=spent)
+            return tight, cand.noted("re-solved with the steering box at the plan's speeds", spent)
         why = cand.reason if not cand.ok else "deeper into a keep-out"
-        note = "; ".join(r for r in (outcome.reason, f"re-solve at the plan's speeds failed ({why}): first plan kept") if r)
-        return data, dataclasses.replace(outcome, reason=note, solve_time_ms=spent)
+        return data, outcome.noted(f"re-solve at the plan's speeds failed ({why}): first plan kept", spent)
 
     def _obstacle_slack(self, w: np.ndarray) -> float:
         """The plan's deepest normalised keep-out intrusion (0: clear of every keep-out)."""
@@ -1223,12 +1223,12 @@ class MpcPlanner:
         spent = outcome.solve_time_ms + cand.solve_time_ms
         if cand.ok and self._planned_hit(nlp.unpack(cand.w)[0], keep) is None:
             note = f"lane change held: its plan hits obstacle {hit[0]} at {hit[1] * self.config.dt_s:.1f} s, the current lane's clears"
-            return keep, dataclasses.replace(cand, reason="; ".join(r for r in (cand.reason, note) if r), solve_time_ms=spent)
+            return keep, cand.noted(note, spent)
         # Not "whichever hits later": a current-lane plan that hits a standing car ahead later
         # than the lane change hits the car beside would drive through the standing car (review
         # probe); the lane change's own stop is tried next (`_avoid_planned_collision`).
         note = f"lane change plan hits obstacle {hit[0]}; the current lane's plan does not clear either"
-        return data, dataclasses.replace(outcome, reason="; ".join(r for r in (outcome.reason, note) if r), solve_time_ms=spent)
+        return data, outcome.noted(note, spent)
 
     def _avoid_planned_collision(self, data: ProblemData, outcome: SolveOutcome) -> SolveOutcome:
         """A plan whose own boxes overlap an obstacle's likely forecast box (plain boxes, no
@@ -1259,11 +1259,11 @@ class MpcPlanner:
             # From the stopping guess the solver can slide back to driving through.
             if self._planned_hit(nlp.unpack(w_stop)[0], data) is not None:
                 note = f"plan hits obstacle {hit[0]} at {hit[1] * self.config.dt_s:.1f} s: no stopping plan clears it"
-                return dataclasses.replace(outcome, reason="; ".join(r for r in (outcome.reason, note) if r), solve_time_ms=spent)
+                return outcome.noted(note, spent)
             cand = SolveOutcome(True, w_stop, f_stop, nlp.violation(w_stop, data), cand.iterations, cand.solve_time_ms,
                                 "the stopping guess, not solved")
         note = f"plan through obstacle {hit[0]} replaced by a stopping plan"
-        return dataclasses.replace(cand, reason="; ".join(r for r in (cand.reason, note) if r), solve_time_ms=spent)
+        return cand.noted(note, spent)
 
     def _planned_hit(self, X: np.ndarray, data: ProblemData, *, likely_only: bool = True,
                      axes_scale: float = 1.0) -> tuple[int, int] | None:
