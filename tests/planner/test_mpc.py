@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 from types import SimpleNamespace
@@ -317,22 +318,54 @@ def test_an_escape_plan_through_a_box_does_not_replace_a_clear_plan():
     assert np.max(np.abs(res.trajectory.y - 4.0)) <= 1.0
 
 
-def test_planned_hit_axes_scale_grows_the_box_tested():
-    """A planned position 2.6 m beside a car's forecast (the plain superellipse's lateral
-    semi-axis is 2**0.25 x 2 m = 2.38 m for two 2 m wide cars) is clear by the plain test and
-    inside the grown one that the escape rule asks its kept plan to clear."""
-    from planner.mpc import _SUPER
-
+def _probe_hit(ego_offset: tuple[float, float], ego_heading: float):
+    """`_planned_hit` for one planned state at stage 11, offset (along, across) [m] from the
+    forecast of a 5 x 2 m car heading along +x (30 m ahead of a 5 x 2 m ego at 25 m/s), at
+    ego_heading [rad]; every other stage far from everything."""
     car = constant_velocity_obstacle(7, 30.0, 4.0, 20.0)
     planner = MpcPlanner(make_config(time_budget_ms=1e4))
     planner.plan(_inp(ego=EgoState(0.0, 4.0, 0.0, 25.0), obstacles=[car]))
     data = planner.last_problem
     j = data.slot_keys.index((7, 0))
     X = np.zeros((planner.nlp.n + 1, 4))
-    X[:, :2] = 1e4  # far from everything
-    X[11, :2] = data.slot_xy[10, j] + np.array([0.0, 2.6])  # the car heads along +x
-    assert planner._planned_hit(X, data) is None
-    assert planner._planned_hit(X, data, axes_scale=_SUPER) == (7, 11)
+    X[:, :2] = 1e4
+    X[11, :2] = data.slot_xy[10, j] + np.array(ego_offset)
+    X[11, 2] = ego_heading
+    return planner._planned_hit(X, data)
+
+
+def test_planned_hit_sees_a_yawed_ego_beside_a_car():
+    """2.5 m beside the car (the superellipse's lateral semi-axis is 2**0.25 x 2 m = 2.38 m):
+    clear pointing the same way; yawed 0.3 rad its corner reaches 2.5 sin 0.3 + cos 0.3 =
+    1.69 m across, into the car's half-width (1 m): a hit, which the superellipse alone missed."""
+    assert _probe_hit((0.0, 2.5), 0.0) is None
+    assert _probe_hit((0.0, 2.5), 0.3) == (7, 11)
+    assert _probe_hit((0.0, 2.5), -0.3) == (7, 11)
+
+
+def test_planned_hit_sees_an_ego_crossing_a_car():
+    """An ego across the car (90 degrees) with its centre 2.8 m from the car's centre line
+    reaches 2.5 + 1 = 3.5 m: overlapping, outside the superellipse (2.38 m); at 3.6 m, clear.
+    And the superellipse's room around a car pointing the same way stays: 0.5 m behind its
+    rear (boxes apart), still a hit."""
+    assert _probe_hit((0.0, 2.8), 0.5 * math.pi) == (7, 11)
+    assert _probe_hit((0.0, 3.6), 0.5 * math.pi) is None
+    assert _probe_hit((-5.5, 0.0), 0.0) == (7, 11)
+
+
+def test_oriented_overlap_matches_the_separating_axis_test_of_two_boxes():
+    from planner.mpc import _oriented_overlap
+    from planner.types import boxes_overlap
+
+    rng = np.random.default_rng(3)
+    K = 400
+    d = rng.uniform(-7.0, 7.0, size=(K, 2))
+    he, ho = rng.uniform(-math.pi, math.pi, size=(2, K))
+    ego_half, ob_half = np.array([2.5, 1.0]), np.array([3.0, 1.2])
+    got = _oriented_overlap(d, he, ego_half, ho, ob_half)
+    want = [boxes_overlap((d[k, 0], d[k, 1], he[k], 5.0, 2.0), (0.0, 0.0, ho[k], 6.0, 2.4)) for k in range(K)]
+    assert got.tolist() == want
+    assert 0 < got.sum() < K  # both outcomes exercised
 
 
 # -- lateral-acceleration limit ----------------------------------------------------------------
@@ -555,7 +588,7 @@ def test_only_likely_forecasts_count_as_a_planned_hit():
     planner.plan(lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (car,), straight_lanes(1), CommandKind.KEEP_LANE))
     data = planner.last_problem
     assert {key for key in data.slot_keys} == {(5, 0), (5, 1)}
-    line = np.column_stack([15.0 * np.concatenate([[0.0], t]), np.zeros(n + 1)])
+    line = np.column_stack([15.0 * np.concatenate([[0.0], t]), np.zeros(n + 1), np.zeros(n + 1)])  # x, y, heading
     assert planner._planned_hit(line, data) is None
     oid, stage = planner._planned_hit(line, data, likely_only=False)
     assert oid == 5 and 0.1 * stage == pytest.approx(40.0 / 15.0 - 5.0 * 2 ** 0.25 / 15.0, abs=0.15)
