@@ -969,16 +969,23 @@ def _oriented_overlap(d: np.ndarray, ego_heading: np.ndarray, ego_half: np.ndarr
     """Per stage, whether the ego's box and an obstacle's box overlap (separating-axis test on
     the four edge normals; touching is not overlapping). d (K, 2) [m]: the ego's centre minus
     the obstacle's; ego_heading, ob_heading (K,) [rad]; ego_half, ob_half (2,) [m]: half-length,
-    half-width. The vectorised form of `planner.types.boxes_overlap`."""
-    apart = np.zeros(d.shape[0], dtype=bool)
-    for h in (ego_heading, ego_heading + 0.5 * math.pi, ob_heading, ob_heading + 0.5 * math.pi):
-        ux, uy = np.cos(h), np.sin(h)
-        reach = (ego_half[0] * np.abs(ux * np.cos(ego_heading) + uy * np.sin(ego_heading))
-                 + ego_half[1] * np.abs(-ux * np.sin(ego_heading) + uy * np.cos(ego_heading))
-                 + ob_half[0] * np.abs(ux * np.cos(ob_heading) + uy * np.sin(ob_heading))
-                 + ob_half[1] * np.abs(-ux * np.sin(ob_heading) + uy * np.cos(ob_heading)))
-        apart |= np.abs(ux * d[:, 0] + uy * d[:, 1]) >= reach
-    return ~apart
+    half-width. The vectorised form of `planner.types.boxes_overlap`; stages whose centres are
+    farther apart than the two boxes' circumradii are answered without the axes (most are)."""
+    out = np.zeros(d.shape[0], dtype=bool)
+    (ae, be), (ao, bo) = ego_half, ob_half
+    near = np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 < (math.hypot(ae, be) + math.hypot(ao, bo)) ** 2)
+    if near.size == 0:
+        return out
+    dx, dy, he, ho = d[near, 0], d[near, 1], ego_heading[near], ob_heading[near]
+    ce, se, co, so = np.cos(he), np.sin(he), np.cos(ho), np.sin(ho)
+    # |cos| and |sin| of the angle between the two headings: how far each box reaches along
+    # the other's axes.
+    c, s = np.abs(ce * co + se * so), np.abs(se * co - ce * so)
+    out[near] = ((np.abs(ce * dx + se * dy) < ae + ao * c + bo * s)
+                 & (np.abs(-se * dx + ce * dy) < be + ao * s + bo * c)
+                 & (np.abs(co * dx + so * dy) < ao + ae * c + be * s)
+                 & (np.abs(-so * dx + co * dy) < bo + ae * s + be * c))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
