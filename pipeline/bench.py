@@ -63,7 +63,8 @@ def bench_switch(off: tuple[str, ...], on: tuple[str, ...], scenario: str, seed:
     the step ratio is the whole stack's; each stage in `stages` is reported too (medians and
     p95 in ms, frames of each setting: an episode may end early under one of them), and for each
     text in `events` the frames of each setting with an event containing it (whether the switch
-    acted on this episode)."""
+    acted on this episode). same_driving: whether every repeat's two runs issued the same
+    controls frame by frame (a switch that changes only how fast the stack runs keeps it)."""
     from pipeline.evaluate import load_stack_config
     from pipeline.stacks import build_stack
     from sims.runner import run_episode
@@ -71,16 +72,20 @@ def bench_switch(off: tuple[str, ...], on: tuple[str, ...], scenario: str, seed:
 
     frames: dict[str, dict[str, list[float]]] = {key: {stage: [] for stage in stages} for key in ("off", "on")}
     event_frames = {key: {text: 0 for text in events} for key in ("off", "on")}
+    same_driving = True
     for _ in range(repeats):
+        controls = {}
         for key, overrides in (("off", off), ("on", on)):
             agent = build_stack("full", load_stack_config(None, overrides))
             record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=agent.sensor_fn, max_steps=steps)
+            controls[key] = [f.control for f in record.frames]
             for stage in stages:
                 frames[key][stage].extend(f.latency_ms[stage] for f in record.frames if stage in f.latency_ms)
             for text in events:
                 event_frames[key][text] += sum(any(text in e for e in f.events) for f in record.frames)
+        same_driving = same_driving and controls["off"] == controls["on"]
     out: dict = {"scenario": scenario, "seed": seed, "frames_each": len(frames["on"]["total"]),
-                 "frames_off": len(frames["off"]["total"])}
+                 "frames_off": len(frames["off"]["total"]), "same_driving": same_driving}
     for key in ("off", "on"):
         for stage in stages:
             med, p95 = _stats(frames[key][stage])
@@ -90,6 +95,17 @@ def bench_switch(off: tuple[str, ...], on: tuple[str, ...], scenario: str, seed:
         for text in events:
             out[f"{key}_frames_with:{text}"] = event_frames[key][text]
     return out
+
+
+def bench_threads_switch(scenario: str = "highway", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
+    """What the perception's auto thread count (`perception.threads` = 0, the default: every core,
+    one episode at a time) saves the `full` step against one thread (`bench_switch`), and whether
+    the driving is the same (it should be: the detections do not depend on the thread count)."""
+    from pipeline.stacks import perception_threads
+
+    out = bench_switch(("perception.threads=1",), ("perception.threads=0",), scenario, seed, steps, repeats,
+                       stages=("total", "perception"))
+    return {"auto_threads": perception_threads(0)} | out
 
 
 def bench_crossing_switch(scenario: str = "intersection-left", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
@@ -192,6 +208,7 @@ def run_bench(out: Path, quick: bool = False) -> dict:
     best = best_available_stack()
     result.update(bench_closed_loop(best, steps=40 if quick else 150))
     if best == "full":
+        result["threads_switch"] = bench_threads_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["crossing_switch"] = bench_crossing_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["lane_change_switches"] = bench_lane_change_switches(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["ego_overlap_switch"] = bench_ego_overlap_switch(steps=40 if quick else 150, repeats=1 if quick else 2)

@@ -7,6 +7,7 @@ episodes.jsonl (atomically) with its trace; summary.json and report.html are wri
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import json
 import multiprocessing as mp
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from pipeline.results import (
     summarize,
     write_json,
 )
-from pipeline.stacks import StackConfig, build_stack, validate_stack_name
+from pipeline.stacks import StackConfig, build_stack, perception_threads, validate_stack_name
 from sims.runner import run_episode
 from sims.scenarios import FREQUENCY_HZ, get_scenario
 
@@ -138,7 +139,8 @@ def run_identity(req: EvaluateRequest, config: StackConfig) -> dict:
 def check_resumable(out: Path, identity: dict) -> None:
     """A rerun into a folder skips the episodes already there, so they must come from the same
     run: refuse a folder whose run.json names another stack, config or step cap. A run.json
-    written before a config key existed counts as that key's old value
+    written before a config key existed counts as that key's old value, and keys that do not
+    change what a run computes (perception.threads) are not compared
     (`pipeline.results.normalised_run_config`)."""
     path = out / RUN_FILE
     if not path.exists():
@@ -150,6 +152,7 @@ def check_resumable(out: Path, identity: dict) -> None:
     if not isinstance(before, dict):
         raise ValueError(f"{path}: not a run record (expected a JSON object); move the folder away to start over")
     before = {**before, "config": normalised_run_config(before.get("config"))}
+    identity = {**identity, "config": normalised_run_config(identity.get("config"))}
     if before != identity:
         shown = describe_differences(before, identity)
         raise ValueError(f"--out {out} holds episodes of another run: {shown}; use another --out, or the same settings to resume")
@@ -160,6 +163,10 @@ def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: i
     agent = build_stack(stack, config)
     record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=getattr(agent, "sensor_fn", None), max_steps=max_steps, stack_name=stack)
     return episode_summary(record), episode_trace(record)
+
+
+def _with_perception_threads(config: StackConfig, threads: int) -> StackConfig:
+    return dataclasses.replace(config, perception=dataclasses.replace(config.perception, threads=threads))
 
 
 def run_evaluate(req: EvaluateRequest, progress: bool = True) -> dict:
@@ -185,8 +192,10 @@ def run_evaluate(req: EvaluateRequest, progress: bool = True) -> dict:
             bar.set_postfix_str(f"{scenario} s{seed}: {summary['end_reason']}")
     else:
         ctx = mp.get_context("spawn")  # torch and forked threads do not mix
+        # Auto perception threads share the cores among the workers (`perception_threads`).
+        shared = _with_perception_threads(config, perception_threads(config.perception.threads, req.workers))
         with cf.ProcessPoolExecutor(max_workers=req.workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_job, *job, config, req.max_steps): job for job in jobs}
+            futures = {pool.submit(_job, *job, shared, req.max_steps): job for job in jobs}
             for fut in cf.as_completed(futures):
                 summary, trace = fut.result()
                 log.append(summary, trace)
@@ -214,6 +223,8 @@ def _run_ray(req: EvaluateRequest, config: StackConfig, jobs, log: EpisodeLog, b
         raise ConfigError("--ray-address needs ray: pip install 'egoflow[dist]'") from None
     ray.init(address=req.ray_address, ignore_reinit_error=True, log_to_driver=False)
     remote = ray.remote(_job)
+    # Ray runs one task per core (num_cpus=1 each): auto perception threads become one.
+    config = _with_perception_threads(config, config.perception.threads or 1)
     pending = [remote.remote(*job, config, req.max_steps) for job in jobs]
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)

@@ -38,15 +38,27 @@ RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "se
                                               "near_zone": "ahead", "near_half_width_m": 2.0}}
 
 
+# Stack config keys that say how a run is executed, not what it computes, by config section:
+# runs that differ only in them are the same run (a folder resumes, seed chunks pool).
+# perception.threads: torch's thread count gives bit-identical detections (README, stop 39).
+EXECUTION_ONLY_KEYS = {"perception": ("threads",)}
+
+
 def normalised_run_config(config: dict | None) -> dict | None:
     """A saved stack config (a run.json's or summary.json's "config") with the settings it
     predates filled in as the values its run had (`RUN_DEFAULTS_OF_OLD_RECORDS`), so that a
-    folder written before a key existed compares equal to a new run of the same settings."""
+    folder written before a key existed compares equal to a new run of the same settings, and
+    without the keys that do not change what it computes (`EXECUTION_ONLY_KEYS`)."""
     if not isinstance(config, dict):
         return config
-    return {section: {**RUN_DEFAULTS_OF_OLD_RECORDS[section], **value}
-            if section in RUN_DEFAULTS_OF_OLD_RECORDS and isinstance(value, dict) else value
-            for section, value in config.items()}
+    out = {}
+    for section, value in config.items():
+        if isinstance(value, dict):
+            value = {**RUN_DEFAULTS_OF_OLD_RECORDS.get(section, {}), **value}
+            for key in EXECUTION_ONLY_KEYS.get(section, ()):
+                value.pop(key, None)
+        out[section] = value
+    return out
 
 
 def flat_keys(d: dict, prefix: str = "") -> dict:

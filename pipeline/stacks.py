@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -74,12 +75,16 @@ class PerceptionStackConfig:
     """checkpoint: the FlowAD model (relative paths are from the repository root);
     score_threshold: detections below are dropped (outside the near field, when near_range_m
     is on: see below); feedback: feed the executed ego poses to the
-    partition (False: fixed start point and sizes, the ablation); threads: torch CPU threads."""
+    partition (False: fixed start point and sizes, the ablation); threads: torch CPU threads for
+    the perception, 0 (the default) = auto, every core this process may use shared out among
+    the episodes run at once (`perception_threads`). The thread count does not change the
+    detections (bit-identical with 1 and 2 threads on this machine, README stop 39), so it is
+    not part of a run's identity (`pipeline.results.EXECUTION_ONLY_KEYS`)."""
 
     checkpoint: str = "checkpoints/flowad/model.pt"
     score_threshold: float = 0.3
     feedback: bool = True
-    threads: int = 1
+    threads: int = 0
     max_forecast_modes: int = 2  # most likely motion modes per track handed to the planner
     min_mode_probability: float = 0.1
     # Where the planner's obstacle forecasts come from: "perception" (the motion head's modes,
@@ -161,8 +166,8 @@ class PerceptionStackConfig:
             raise ValueError(f"perception.near_zone must be one of {', '.join(NEAR_ZONES)}, got {self.near_zone!r}")
         if not (math.isfinite(self.near_half_width_m) and self.near_half_width_m > 0):
             raise ValueError(f"perception.near_half_width_m must be finite and > 0, got {self.near_half_width_m}")
-        if self.threads < 1:
-            raise ValueError("perception.threads must be >= 1")
+        if self.threads < 0:
+            raise ValueError(f"perception.threads must be >= 0 (0: auto), got {self.threads}")
         if self.max_forecast_modes < 1:
             raise ValueError("perception.max_forecast_modes must be >= 1")
         if not all(math.isfinite(v) and v >= 0 for v in (self.obstacle_inflation_long_m, self.obstacle_inflation_lat_m)):
@@ -375,6 +380,20 @@ class UnknownStackError(ValueError):
     pass
 
 
+def perception_threads(threads: int, concurrent_episodes: int = 1) -> int:
+    """The torch thread count for `perception.threads`: itself when set (>= 1); for 0 (auto),
+    the cores this process may use (its CPU affinity) divided among concurrent_episodes, the
+    episodes that run at once on them (evaluate's --workers), at least 1. Why auto: on this
+    2-core machine the perception is the step's largest stage, and runs one episode at a
+    time on both cores faster (`egoflow bench`, case perception_threads; README, stop 39)."""
+    if threads < 0 or concurrent_episodes < 1:
+        raise ValueError(f"perception threads must be >= 0 and concurrent episodes >= 1, got {threads}, {concurrent_episodes}")
+    if threads:
+        return threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // concurrent_episodes)
+
+
 def _perception(config: StackConfig, *, scene_features: bool):
     """The shipped (or configured) FlowAD checkpoint behind FlowADPerception; scene_features: the
     learned planner's inputs are computed too (only the learned stacks read them)."""
@@ -386,7 +405,7 @@ def _perception(config: StackConfig, *, scene_features: bool):
     path = config.perception.checkpoint_path()
     if not path.is_file():
         raise ValueError(f"perception.checkpoint: no such file {path} (train one with egoflow train, or use a shipped one)")
-    torch.set_num_threads(config.perception.threads)
+    torch.set_num_threads(perception_threads(config.perception.threads))
     model, _ = load_checkpoint(path, camera=dataclasses.asdict(config.camera), camera_source="the stack's [camera]")
     return FlowADPerception(model, score_threshold=config.perception.detector_score_threshold(), scene_features=scene_features)
 

@@ -1,10 +1,10 @@
-"""The crossing switch's bench case runs the switch off and on and reports both (no timing
-assertions: bench, not tests)."""
+"""The bench's switch cases run a switch off and on and report both (no timing assertions:
+bench, not tests)."""
 
 import numpy as np
 
 from pipeline.bench import (bench_crossing_switch, bench_ego_overlap_switch, bench_lane_change_switches, bench_near_field_switch,
-                            machine_description)
+                            bench_threads_switch, machine_description)
 
 
 def test_crossing_switch_case_reports_both_settings():
@@ -40,6 +40,25 @@ def test_near_field_switch_case_counts_the_frames_the_near_field_kept_a_detectio
     assert 0 < out["on_tracker_median_ms"] <= out["on_tracker_p95_ms"]
     # On, a detection scored in [0.2, 0.35) within 15 m reaches the tracker in the first frames.
     assert out["frames_off"] == 4 and 1 <= out["on_frames_with:near_field_detection"] <= 4
+
+
+def test_threads_switch_case_drives_the_same_with_one_and_auto_threads():
+    """The case's claim is that the thread count changes speed only: the same controls frame by
+    frame with one thread and with auto, and the perception stage timed for both. (On a
+    one-core machine auto is one thread and the case compares a setting with itself.)"""
+    out = bench_threads_switch(steps=4, repeats=1)
+    assert out["scenario"] == "highway" and out["frames_each"] == out["frames_off"] == 4
+    assert out["auto_threads"] >= 1
+    assert out["same_driving"] is True
+    for key in ("off", "on"):
+        assert 0 < out[f"{key}_perception_median_ms"] <= out[f"{key}_perception_p95_ms"]
+
+
+def test_a_switch_that_changes_the_controls_is_not_reported_as_the_same_driving():
+    from pipeline.bench import bench_switch
+
+    out = bench_switch(("smoothing=true",), ("smoothing=false",), "highway", steps=3, repeats=1)
+    assert out["same_driving"] is False
 
 
 def test_the_bench_names_the_machine_it_timed():

@@ -145,6 +145,20 @@ def test_folder_written_before_a_switch_ran_without_it(tmp_path, capsys, key):
     assert (out / "episodes.jsonl").read_text() == kept
 
 
+def test_a_folder_resumes_with_another_perception_thread_count(tmp_path):
+    """perception.threads changes how fast a run goes, not what it computes
+    (`pipeline.results.EXECUTION_ONLY_KEYS`): a folder written with one thread (stop 38's
+    default) resumes under today's auto, and with any other count."""
+    out = tmp_path / "a"
+    args, run = _old_folder(out)
+    run["config"]["perception"]["threads"] = 1
+    (out / "run.json").write_text(json.dumps(run))
+    kept = (out / "episodes.jsonl").read_text()
+    assert main(args) == 0
+    assert main(args + ["--set", "perception.threads=2"]) == 0
+    assert (out / "episodes.jsonl").read_text() == kept
+
+
 def test_console_script_exit_code(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "0", "--seed", "0", "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert proc.returncode != 0

@@ -25,3 +25,22 @@ def test_mpc_gt_takes_the_crossing_worst_case_modes_only_when_asked():
         run_episode(get_scenario("intersection-left"), agent, 0, stack_name="mpc-gt", max_steps=40)
         added[on] = sum(counts)
     assert added[False] == 0 and added[True] > 0
+
+
+def test_perception_threads_auto_shares_the_cores_among_the_episodes_run_at_once(monkeypatch):
+    import os
+
+    import pytest
+
+    from pipeline.config import ConfigError
+    from pipeline.stacks import perception_threads
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    assert perception_threads(0) == 4
+    assert perception_threads(0, concurrent_episodes=2) == 2
+    assert perception_threads(0, concurrent_episodes=8) == 1
+    assert perception_threads(3, concurrent_episodes=8) == 3  # an explicit count is kept
+    with pytest.raises(ValueError, match="concurrent episodes >= 1"):
+        perception_threads(0, concurrent_episodes=0)
+    with pytest.raises((ConfigError, ValueError), match="perception.threads must be >= 0"):
+        load_stack_config(None, ("perception.threads=-1",))
