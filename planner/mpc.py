@@ -69,6 +69,7 @@ from planner.types import (
     Trajectory,
     boxes_overlap,
     braking_trajectory,
+    oriented_boxes_overlap,
 )
 
 NX, NU = 4, 2
@@ -113,7 +114,9 @@ class ProblemData:
     x0 (4,); p (n_p,) the packed parameter vector; slot_keys: (obstacle_id, forecast index) of
     each used slot, in slot order; slot_axes (M, 2) [m] keep-out semi-axes without margins
     (the plain collision check of a fallback plan); slot_xy (N, M, 2), slot_heading (N, M);
-    notes: what was dropped or changed while building it.
+    slot_half_sizes (M, 2) [m] each slot's obstacle half-length and half-width, ego_half_size
+    (2,) [m] the ego's (the oriented-box part of `MpcPlanner._planned_hit`); notes: what was
+    dropped or changed while building it.
     """
 
     x0: np.ndarray
@@ -123,11 +126,11 @@ class ProblemData:
     slot_axes: np.ndarray
     slot_xy: np.ndarray
     slot_heading: np.ndarray
+    slot_half_sizes: np.ndarray
+    ego_half_size: np.ndarray
     notes: tuple[str, ...] = ()
     lane_width_m: float = 4.0
     box_speed: np.ndarray | None = None  # (N,) [m/s] the speeds the steering box was computed for
-    slot_half_sizes: np.ndarray | None = None
-    ego_half_size: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -960,32 +963,8 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     p[sl["weights"]] = nlp.weights
     return ProblemData(x0=x0, u_prev=u_prev, p=p, slot_keys=tuple(keys), slot_axes=plain_axes,
                        slot_xy=slot_xy, slot_heading=slot_head, notes=tuple(notes),
-                       lane_width_m=float(reference.value_at("width_m", np.array([s0]))[0]), box_speed=v_box,
-                       slot_half_sizes=half_sizes, ego_half_size=np.array([0.5 * ego.length, 0.5 * ego.width]))
-
-
-def _oriented_overlap(d: np.ndarray, ego_heading: np.ndarray, ego_half: np.ndarray, ob_heading: np.ndarray,
-                      ob_half: np.ndarray) -> np.ndarray:
-    """Per stage, whether the ego's box and an obstacle's box overlap (separating-axis test on
-    the four edge normals; touching is not overlapping). d (K, 2) [m]: the ego's centre minus
-    the obstacle's; ego_heading, ob_heading (K,) [rad]; ego_half, ob_half (2,) [m]: half-length,
-    half-width. The vectorised form of `planner.types.boxes_overlap`; stages whose centres are
-    farther apart than the two boxes' circumradii are answered without the axes (most are)."""
-    out = np.zeros(d.shape[0], dtype=bool)
-    (ae, be), (ao, bo) = ego_half, ob_half
-    near = np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 < (math.hypot(ae, be) + math.hypot(ao, bo)) ** 2)
-    if near.size == 0:
-        return out
-    dx, dy, he, ho = d[near, 0], d[near, 1], ego_heading[near], ob_heading[near]
-    ce, se, co, so = np.cos(he), np.sin(he), np.cos(ho), np.sin(ho)
-    # |cos| and |sin| of the angle between the two headings: how far each box reaches along
-    # the other's axes.
-    c, s = np.abs(ce * co + se * so), np.abs(se * co - ce * so)
-    out[near] = ((np.abs(ce * dx + se * dy) < ae + ao * c + bo * s)
-                 & (np.abs(-se * dx + ce * dy) < be + ao * s + bo * c)
-                 & (np.abs(co * dx + so * dy) < ao + ae * c + be * s)
-                 & (np.abs(-so * dx + co * dy) < bo + ae * s + be * c))
-    return out
+                       slot_half_sizes=half_sizes, ego_half_size=np.array([0.5 * ego.length, 0.5 * ego.width]),
+                       lane_width_m=float(reference.value_at("width_m", np.array([s0]))[0]), box_speed=v_box)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1300,7 +1279,7 @@ class MpcPlanner:
         keep-out shape without margins (the superellipse through the corners of both cars'
         summed half-sizes, along the obstacle's heading), or (2) the ego's box at its planned
         heading overlapping the obstacle's box at its forecast heading (separating axes,
-        `_oriented_overlap`). (1) alone is the Minkowski sum only for cars pointing the same
+        `planner.types.oriented_boxes_overlap`). (1) alone is the Minkowski sum only for cars pointing the same
         way: across a car crossing at 90 degrees it is 2.4 m where the cars reach 3.5 m, and
         an ego yawed 0.23 rad in a lane change overlapped the car beside while (1) called the
         plan clear (tests/planner/test_mpc.py::
@@ -1312,7 +1291,6 @@ class MpcPlanner:
         n = min(self.nlp.n, X.shape[0] - 1)
         weights = data.p[self.nlp.param_slices["slot_weight"]]
         pos = X[1:n + 1, :2]
-        exact = data.slot_half_sizes is not None and data.ego_half_size is not None
         first: tuple[int, int] | None = None
         for j, (oid, fidx) in enumerate(data.slot_keys):
             if likely_only and fidx > 0 and weights[j] < YIELD_MIN_MODE_PROBABILITY:
@@ -1322,8 +1300,7 @@ class MpcPlanner:
             lon = np.cos(head) * d[:, 0] + np.sin(head) * d[:, 1]
             lat = -np.sin(head) * d[:, 0] + np.cos(head) * d[:, 1]
             touching = (lon / data.slot_axes[j, 0]) ** 4 + (lat / data.slot_axes[j, 1]) ** 4 < 1.0
-            if exact:
-                touching |= _oriented_overlap(d, X[1:n + 1, 2], data.ego_half_size, head, data.slot_half_sizes[j])
+            touching |= oriented_boxes_overlap(d, X[1:n + 1, 2], data.ego_half_size, head, data.slot_half_sizes[j])
             inside = np.flatnonzero(touching)
             if inside.size and (first is None or inside[0] + 1 < first[1]):
                 first = (oid, int(inside[0]) + 1)

@@ -332,14 +332,33 @@ def box_corners(x: float, y: float, heading: float, length: float, width: float)
 
 
 def boxes_overlap(a: tuple[float, float, float, float, float], b: tuple[float, float, float, float, float]) -> bool:
-    """Separating-axis test for two boxes (x, y, heading, length, width) [m, rad]."""
-    ca_, cb = box_corners(*a), box_corners(*b)
-    for h in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
-        axis = np.array([math.cos(h), math.sin(h)])
-        pa, pb = ca_ @ axis, cb @ axis
-        if pa.max() < pb.min() or pb.max() < pa.min():
-            return False
-    return True
+    """Separating-axis test for two boxes (x, y, heading, length, width) [m, rad]; touching counts
+    as overlapping. One stage of `oriented_boxes_overlap`."""
+    d = np.array([[a[0] - b[0], a[1] - b[1]]])
+    return bool(oriented_boxes_overlap(d, np.array([a[2]]), (0.5 * a[3], 0.5 * a[4]), np.array([b[2]]), (0.5 * b[3], 0.5 * b[4]))[0])
+
+
+def oriented_boxes_overlap(d: np.ndarray, heading_a: np.ndarray, half_a, heading_b: np.ndarray, half_b) -> np.ndarray:
+    """Per row, whether box A and box B overlap (separating-axis test on the four edge normals;
+    touching counts as overlapping). d (K, 2) [m]: A's centre minus B's; heading_a, heading_b
+    (K,) [rad]; half_a, half_b (2,) [m]: each box's half-length and half-width, the same for every
+    row. Rows whose centres are farther apart than the two boxes' circumradii are answered without
+    the axes (in a planner's horizon, most are)."""
+    out = np.zeros(d.shape[0], dtype=bool)
+    (la, wa), (lb, wb) = half_a, half_b
+    near = np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 <= (math.hypot(la, wa) + math.hypot(lb, wb)) ** 2)
+    if near.size == 0:
+        return out
+    dx, dy, ha, hb = d[near, 0], d[near, 1], heading_a[near], heading_b[near]
+    ca, sa, cb, sb = np.cos(ha), np.sin(ha), np.cos(hb), np.sin(hb)
+    # |cos| and |sin| of the angle between the two headings: how far each box reaches along the
+    # other's axes.
+    c, s = np.abs(ca * cb + sa * sb), np.abs(sa * cb - ca * sb)
+    out[near] = ((np.abs(ca * dx + sa * dy) <= la + lb * c + wb * s)
+                 & (np.abs(-sa * dx + ca * dy) <= wa + lb * s + wb * c)
+                 & (np.abs(cb * dx + sb * dy) <= lb + la * c + wa * s)
+                 & (np.abs(-sb * dx + cb * dy) <= wb + la * s + wa * c))
+    return out
 
 
 def path_headings(path: np.ndarray, start: np.ndarray, initial: float, min_step_m: float = 0.05) -> np.ndarray:
