@@ -205,8 +205,7 @@ def _train(args) -> int:
 
     if args.epochs is not None and args.epochs < 1:
         raise ValueError(f"--epochs must be >= 1; got {args.epochs}")
-    if args.threads < 1:
-        raise ValueError(f"--threads must be >= 1; got {args.threads}")
+    _check_threads(args.threads)
     _require_datasets(args.data, args.extra_data)
     if args.init_from is not None and not args.init_from.is_file():
         raise ValueError(f"--init-from {args.init_from}: no such file")
@@ -229,8 +228,7 @@ def _train_planner(args) -> int:
     _require_datasets(args.data)
     if not args.perception.is_file():
         raise ValueError(f"--perception {args.perception}: no such file")
-    if args.threads < 1:
-        raise ValueError(f"--threads must be >= 1; got {args.threads}")
+    _check_threads(args.threads)
     if args.cache is not None and args.cache.exists() and not args.cache.is_dir():
         raise ValueError(f"--cache {args.cache} exists and is not a folder")
     if args.out.exists() and not args.out.is_dir():
@@ -247,9 +245,15 @@ def _train_planner(args) -> int:
     return 0
 
 
+def _check_threads(threads: int) -> None:
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1; got {threads}")
+
+
 def _open_loop(args) -> int:
     import json
 
+    _check_threads(args.threads)
     from perception.evaluate import evaluate_checkpoint
 
     if not args.checkpoint.is_file():
@@ -300,6 +304,7 @@ def _ablation(args) -> int:
     from perception.ablation import is_module_toggle, module_ablation_configs, resolve_config, run_ablation
 
     _require_datasets(args.data, args.extra_data)
+    _check_threads(args.threads)
     seeds = _seed_list("--seeds", args.seeds)
     module_seeds = seeds if args.module_seeds is None else _seed_list("--module-seeds", args.module_seeds)
     if args.steps < 1:

@@ -22,6 +22,7 @@ from pipeline.results import (  # noqa: E402
     describe_differences,
     load_trace,
     normalised_run_config,
+    torch_threads_of,
     trace_latency,
     write_json,
 )
@@ -177,7 +178,8 @@ def comparison(folders: list) -> dict:
             sub = [e for e in episodes if e["scenario"] == sc]
             rows[sc] = {m: _stats([fn(e) for e in sub]) for m, (fn, _) in EPISODE_VALUES.items()}
         stacks.append({"folder": folder, "label": label, "stack": summary["stack"], "scenarios": scenarios, "episodes": len(episodes),
-                       "rows": rows, "crashes": _crash_counts(episodes), "latency_ms": summary.get("latency_ms", {}), "summary_metrics": summary["metrics"]})
+                       "rows": rows, "crashes": _crash_counts(episodes), "latency_ms": summary.get("latency_ms", {}),
+                       "torch_threads": torch_threads_of(episodes), "summary_metrics": summary["metrics"]})
     names = [s["stack"] for s in stacks]
     if len(set(names)) != len(names):
         # Same stack twice (e.g. feedback on/off): tell them apart by folder name.
@@ -219,6 +221,8 @@ def markdown(comp: dict) -> str:
             v = s["latency_ms"].get(stage) or {}
             cells.append("–" if v.get("median") is None else f"{v['median']:.1f} / {v['p95']:.1f}")
         lines.append(f"| {stage} | " + " | ".join(cells) + " |")
+    # The perception's thread count: auto resolves per machine and --workers, so say what ran.
+    lines.append("| torch threads | " + " | ".join(", ".join(map(str, s["torch_threads"])) or "–" for s in stacks) + " |")
     return "\n".join(lines) + "\n"
 
 

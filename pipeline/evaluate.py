@@ -10,6 +10,7 @@ import concurrent.futures as cf
 import dataclasses
 import json
 import multiprocessing as mp
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,7 +163,11 @@ def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: i
     """One episode (runs in a worker process)."""
     agent = build_stack(stack, config)
     record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=getattr(agent, "sensor_fn", None), max_steps=max_steps, stack_name=stack)
-    return episode_summary(record), episode_trace(record)
+    summary = episode_summary(record)
+    # The thread count the perception really ran with (`perception.threads` = 0 resolves per
+    # machine and --workers); None for a stack without a network.
+    summary["torch_threads"] = sys.modules["torch"].get_num_threads() if getattr(agent, "perception", None) is not None else None
+    return summary, episode_trace(record)
 
 
 def _with_perception_threads(config: StackConfig, threads: int) -> StackConfig:

@@ -277,6 +277,14 @@ def trace_latency(located_episodes) -> dict:
     return {stage: _stage_stats(v) for stage, v in samples.items()}
 
 
+def torch_threads_of(episodes: list[dict]) -> list[int]:
+    """The torch thread counts the episodes ran their perception with (episodes.jsonl's
+    "torch_threads", written by `egoflow evaluate`; none for stacks without a network and for
+    episodes written before stop 39), sorted: the latency's context, since a config's
+    `perception.threads` = 0 (auto) depends on the machine and --workers."""
+    return sorted({e["torch_threads"] for e in episodes if e.get("torch_threads") is not None})
+
+
 def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[str], seed: int, n_episodes: int, dt_s: float, config: dict) -> dict:
     """summary.json: overall and per-scenario metrics, exact latency statistics from the traces."""
     per_scenario = {}
@@ -299,6 +307,7 @@ def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[s
         "versions": package_versions(),
         "metrics": aggregate(episodes, dt_s),
         "latency_ms": trace_latency((out_dir, e) for e in episodes),
+        "torch_threads": torch_threads_of(episodes),
         "per_scenario": per_scenario,
         "never_complied_commands": never,
         "config": config,

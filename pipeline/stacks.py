@@ -385,7 +385,7 @@ def perception_threads(threads: int, concurrent_episodes: int = 1) -> int:
     the cores this process may use (its CPU affinity) divided among concurrent_episodes, the
     episodes that run at once on them (evaluate's --workers), at least 1. Why auto: on this
     2-core machine the perception is the step's largest stage, and runs one episode at a
-    time on both cores faster (`egoflow bench`, case perception_threads; README, stop 39)."""
+    time on both cores faster (`egoflow bench`, case threads_switch; README, stop 39)."""
     if threads < 0 or concurrent_episodes < 1:
         raise ValueError(f"perception threads must be >= 0 and concurrent episodes >= 1, got {threads}, {concurrent_episodes}")
     if threads:

@@ -159,6 +159,21 @@ def test_a_folder_resumes_with_another_perception_thread_count(tmp_path):
     assert (out / "episodes.jsonl").read_text() == kept
 
 
+def test_the_perceptions_thread_count_is_recorded_per_episode_and_in_the_summary(tmp_path):
+    """perception.threads = 0 (auto) resolves per machine and --workers, so the count each
+    episode ran with is written beside its latency; a stack without a network records none."""
+    from pipeline.stacks import perception_threads
+
+    args = ["evaluate", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "3", "--no-progress"]
+    for stack, extra, want in (("full", [], perception_threads(0)), ("full", ["--set", "perception.threads=1"], 1),
+                               ("idm", [], None)):
+        out = tmp_path / f"{stack}{len(extra)}"
+        assert main(args + ["--stack", stack, "--out", str(out), *extra]) == 0
+        (episode,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        assert episode["torch_threads"] == want
+        assert json.loads((out / "summary.json").read_text())["torch_threads"] == ([] if want is None else [want])
+
+
 def test_console_script_exit_code(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "0", "--seed", "0", "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert proc.returncode != 0
