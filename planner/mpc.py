@@ -69,7 +69,6 @@ from planner.types import (
     Trajectory,
     boxes_overlap,
     braking_trajectory,
-    oriented_boxes_overlap,
 )
 
 NX, NU = 4, 2
@@ -114,9 +113,7 @@ class ProblemData:
     x0 (4,); p (n_p,) the packed parameter vector; slot_keys: (obstacle_id, forecast index) of
     each used slot, in slot order; slot_axes (M, 2) [m] keep-out semi-axes without margins
     (the plain collision check of a fallback plan); slot_xy (N, M, 2), slot_heading (N, M);
-    slot_half_sizes (M, 2) [m] each slot's obstacle half-length and half-width, ego_half_size
-    (2,) [m] the ego's (the oriented-box part of `MpcPlanner._planned_hit`); notes: what was
-    dropped or changed while building it.
+    notes: what was dropped or changed while building it.
     """
 
     x0: np.ndarray
@@ -126,8 +123,6 @@ class ProblemData:
     slot_axes: np.ndarray
     slot_xy: np.ndarray
     slot_heading: np.ndarray
-    slot_half_sizes: np.ndarray
-    ego_half_size: np.ndarray
     notes: tuple[str, ...] = ()
     lane_width_m: float = 4.0
     box_speed: np.ndarray | None = None  # (N,) [m/s] the speeds the steering box was computed for
@@ -886,8 +881,7 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
         for j, xy, head, prob in tracks:
             d = float(np.min(np.hypot(*(xy - nominal_xy[1:]).T)))
             if d <= cl.range_m:
-                candidates.append((d, ob.obstacle_id, j, xy, head, float(np.clip(prob, 0.0, 1.0)), half_long, half_lat,
-                                   (0.5 * ob.length, 0.5 * ob.width)))
+                candidates.append((d, ob.obstacle_id, j, xy, head, float(np.clip(prob, 0.0, 1.0)), half_long, half_lat))
     candidates.sort(key=lambda c: (c[0], -c[5]))
     if len(candidates) > m:
         notes.append(f"{len(candidates) - m} obstacle forecasts beyond the {m} slots ignored (farthest first)")
@@ -897,15 +891,13 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     slot_head = np.zeros((n, m))
     axes = np.ones((m, 2))
     plain_axes = np.ones((m, 2))
-    half_sizes = np.zeros((m, 2))  # empty slots: a point at _FAR_M, never hit
     slot_weight = np.zeros(m)
     headway_on_plan = np.zeros(m)
     keys = []
     obs_by_id = {ob.obstacle_id: ob for ob in obstacles}
     centre_xy = slot_xy.copy()
-    for j, (_, oid, fidx, xy, head, prob, hl, hw, own_half) in enumerate(chosen):
+    for j, (_, oid, fidx, xy, head, prob, hl, hw) in enumerate(chosen):
         slot_xy[:, j] = xy
-        half_sizes[j] = own_half
         slot_head[:, j] = head
         # Headway only on the side that faces the ego: behind a car ahead of the ego (the
         # ego's own time gap, headway_s x ego speed), in front of a car behind it (half its
@@ -963,7 +955,6 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
     p[sl["weights"]] = nlp.weights
     return ProblemData(x0=x0, u_prev=u_prev, p=p, slot_keys=tuple(keys), slot_axes=plain_axes,
                        slot_xy=slot_xy, slot_heading=slot_head, notes=tuple(notes),
-                       slot_half_sizes=half_sizes, ego_half_size=np.array([0.5 * ego.length, 0.5 * ego.width]),
                        lane_width_m=float(reference.value_at("width_m", np.array([s0]))[0]), box_speed=v_box)
 
 
@@ -1142,11 +1133,16 @@ class MpcPlanner:
         # object's history. On the bench's recorded problems 88 and 90 both solvers' first
         # plans were clear (within 1e-4 of each other), both escapes ran through a box, and
         # SQP ended on the unsolved stopping guess at 62-73x IPOPT's objective (found in review).
-        # "Clear" is `_planned_hit`'s test, which includes the cars' oriented boxes: a first plan
-        # yawed in a lane change that overlaps the car beside is not clear, and its escape goes
-        # ahead (to be mended by the lane-change hold).
+        # "Clear" with a margin: the plain test's superellipse (through the corners of the two
+        # cars' summed half-sizes) assumes both point the same way, and an ego yawed in a lane
+        # change reaches past it: in tests/planner/test_mpc.py::
+        # test_plan_holds_the_lane_change_where_the_current_lane_clears the first plan, yawed
+        # 0.23 rad, overlaps the car beside at stage 16 while the plain test calls it clear, and
+        # kept, it was not mended by the lane-change hold as the escape's plan had been. So the
+        # kept plan must clear the superellipse grown by 2**0.25 again (half-axes sqrt(2) x the
+        # summed half-sizes). On the bench's problems 88 and 90 the rule still acts.
         must_clear = (outcome.ok and self.config.stop_before_collision
-                      and self._planned_hit(nlp.unpack(outcome.w)[0], data) is None)
+                      and self._planned_hit(nlp.unpack(outcome.w)[0], data, axes_scale=_SUPER) is None)
         refused: int | None = None  # the obstacle the first refused candidate runs through
         for off in (-data.lane_width_m, data.lane_width_m):
             w0 = nlp.project(nlp.tracking_guess(data, off), data)
@@ -1269,25 +1265,23 @@ class MpcPlanner:
         note = f"plan through obstacle {hit[0]} replaced by a stopping plan"
         return cand.noted(note, spent)
 
-    def _planned_hit(self, X: np.ndarray, data: ProblemData, *, likely_only: bool = True) -> tuple[int, int] | None:
-        """(obstacle id, stage k >= 1) of the earliest planned state X[k] (X: (N+1, >= 3) states
-        from now, x [m], y [m], heading [rad] first) that touches an obstacle's forecast box, or
-        None. likely_only: only forecasts with probability >= YIELD_MIN_MODE_PROBABILITY, and
-        every obstacle's first.
+    def _planned_hit(self, X: np.ndarray, data: ProblemData, *, likely_only: bool = True,
+                     axes_scale: float = 1.0) -> tuple[int, int] | None:
+        """(obstacle id, stage k >= 1) of the earliest planned position X[k] (X: (N+1, >= 2)
+        states from now) inside an obstacle's forecast box (plain semi-axes, the NLP's
+        superellipse), or None. likely_only: only forecasts with probability >=
+        YIELD_MIN_MODE_PROBABILITY, and every obstacle's first. axes_scale: the superellipse's
+        semi-axes (already through the summed box's corners) times this, a margin (`_escape`).
 
-        A stage touches a box where either test says so: (1) the ego's centre inside the NLP's
-        keep-out shape without margins (the superellipse through the corners of both cars'
-        summed half-sizes, along the obstacle's heading), or (2) the ego's box at its planned
-        heading overlapping the obstacle's box at its forecast heading (separating axes,
-        `planner.types.oriented_boxes_overlap`). (1) alone is the Minkowski sum only for cars pointing the same
-        way: across a car crossing at 90 degrees it is 2.4 m where the cars reach 3.5 m, and
-        an ego yawed 0.23 rad in a lane change overlapped the car beside while (1) called the
-        plan clear (tests/planner/test_mpc.py::
-        test_plan_holds_the_lane_change_where_the_current_lane_clears). (2) alone would drop
-        (1)'s room around cars pointing the same way (up to 19 % of the summed half-sizes,
-        ~0.9 m behind a car), which every stop, hold and escape rule was measured with, so
-        the test is their union: it flags every stage (1) flagged, and the yawed and crossing
-        overlaps (1) missed."""
+        The box is the keep-out's shape without margins: both cars' half-lengths along the
+        obstacle's heading, their half-widths across it. That is the Minkowski sum only for
+        cars pointing the same way; for a car crossing at 90 degrees it is too short across
+        (2.4 m where the cars reach 3.5 m) and too long along (found in review). So a stopping
+        plan "clear" of a crossing car can still touch it. Tried at stop 39 and reverted: this
+        test OR the two cars' oriented boxes overlapping at each stage (their planned and
+        forecast headings, `planner.types.oriented_boxes_overlap`), with `_escape`'s margin
+        dropped for it. `mpc-gt` crashed 6 of 160 against 6, `full` 6 of 80 against 2 (the four
+        new ones at the junctions, the roundabout and highway-dense; README, stop 39)."""
         n = min(self.nlp.n, X.shape[0] - 1)
         weights = data.p[self.nlp.param_slices["slot_weight"]]
         pos = X[1:n + 1, :2]
@@ -1299,9 +1293,8 @@ class MpcPlanner:
             d = pos - xy
             lon = np.cos(head) * d[:, 0] + np.sin(head) * d[:, 1]
             lat = -np.sin(head) * d[:, 0] + np.cos(head) * d[:, 1]
-            touching = (lon / data.slot_axes[j, 0]) ** 4 + (lat / data.slot_axes[j, 1]) ** 4 < 1.0
-            touching |= oriented_boxes_overlap(d, X[1:n + 1, 2], data.ego_half_size, head, data.slot_half_sizes[j])
-            inside = np.flatnonzero(touching)
+            a_lon, a_lat = axes_scale * data.slot_axes[j, 0], axes_scale * data.slot_axes[j, 1]
+            inside = np.flatnonzero((lon / a_lon) ** 4 + (lat / a_lat) ** 4 < 1.0)
             if inside.size and (first is None or inside[0] + 1 < first[1]):
                 first = (oid, int(inside[0]) + 1)
         return first
@@ -1573,7 +1566,7 @@ class MpcPlanner:
             return False, "too short"
         if math.hypot(traj.x[0] - ego.x, traj.y[0] - ego.y) > 2.0 or abs(traj.speed[0] - ego.speed) > 2.0:
             return False, "too far from the ego state"
-        hit = self._planned_hit(np.column_stack([traj.x, traj.y, traj.heading]), data, likely_only=False)
+        hit = self._planned_hit(np.column_stack([traj.x, traj.y]), data, likely_only=False)
         if hit is not None:
             return False, f"hits obstacle {hit[0]}"
         return True, ""

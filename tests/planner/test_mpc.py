@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 from types import SimpleNamespace
@@ -318,85 +317,22 @@ def test_an_escape_plan_through_a_box_does_not_replace_a_clear_plan():
     assert np.max(np.abs(res.trajectory.y - 4.0)) <= 1.0
 
 
-def _probe_hit(ego_offset: tuple[float, float], ego_heading: float, *, car_heading: float = 0.0,
-               car_size: tuple[float, float] = (5.0, 2.0)):
-    """`_planned_hit` for one planned state at stage 11, offset (along, across) [m] in the car's
-    own frame from the forecast of a car (length, width car_size [m]) driving at 20 m/s along
-    car_heading [rad] from 30 m ahead of a 5 x 2 m ego at 25 m/s, at ego_heading [rad]
-    relative to the car's; every other stage far from everything."""
-    vx, vy = 20.0 * math.cos(car_heading), 20.0 * math.sin(car_heading)
-    car = constant_velocity_obstacle(7, 30.0, 4.0, vx, vy, length=car_size[0], width=car_size[1])
+def test_planned_hit_axes_scale_grows_the_box_tested():
+    """A planned position 2.6 m beside a car's forecast (the plain superellipse's lateral
+    semi-axis is 2**0.25 x 2 m = 2.38 m for two 2 m wide cars) is clear by the plain test and
+    inside the grown one that the escape rule asks its kept plan to clear."""
+    from planner.mpc import _SUPER
+
+    car = constant_velocity_obstacle(7, 30.0, 4.0, 20.0)
     planner = MpcPlanner(make_config(time_budget_ms=1e4))
     planner.plan(_inp(ego=EgoState(0.0, 4.0, 0.0, 25.0), obstacles=[car]))
     data = planner.last_problem
     j = data.slot_keys.index((7, 0))
-    c, s = math.cos(car_heading), math.sin(car_heading)
     X = np.zeros((planner.nlp.n + 1, 4))
-    X[:, :2] = 1e4
-    X[11, :2] = data.slot_xy[10, j] + np.array([c * ego_offset[0] - s * ego_offset[1], s * ego_offset[0] + c * ego_offset[1]])
-    X[11, 2] = car_heading + ego_heading
-    return planner._planned_hit(X, data)
-
-
-def test_planned_hit_sees_a_yawed_ego_beside_a_car():
-    """2.5 m beside the car (the superellipse's lateral semi-axis is 2**0.25 x 2 m = 2.38 m):
-    clear pointing the same way; yawed 0.3 rad its corner reaches 2.5 sin 0.3 + cos 0.3 =
-    1.69 m across, into the car's half-width (1 m): a hit, which the superellipse alone missed."""
-    assert _probe_hit((0.0, 2.5), 0.0) is None
-    assert _probe_hit((0.0, 2.5), 0.3) == (7, 11)
-    assert _probe_hit((0.0, 2.5), -0.3) == (7, 11)
-
-
-def test_planned_hit_sees_an_ego_crossing_a_car():
-    """An ego across the car (90 degrees) with its centre 2.8 m from the car's centre line
-    reaches 2.5 + 1 = 3.5 m: overlapping, outside the superellipse (2.38 m); at 3.6 m, clear.
-    And the superellipse's room around a car pointing the same way stays: 0.5 m behind its
-    rear (boxes apart), still a hit."""
-    assert _probe_hit((0.0, 2.8), 0.5 * math.pi) == (7, 11)
-    assert _probe_hit((0.0, 3.6), 0.5 * math.pi) is None
-    assert _probe_hit((-5.5, 0.0), 0.0) == (7, 11)
-
-
-def test_planned_hit_uses_the_obstacles_own_size_and_heading():
-    """A 12 x 2.5 m truck heading 0.5 rad off the road, the ego (5 x 2 m) across it. The
-    superellipse's semi-axes: 2**0.25 x (8.5, 2.25) = (10.1, 2.68) m along / across the truck.
-    Across the truck the two boxes reach 2.5 + 1.25 = 3.75 m: at 4.6 m clear, at 3.4 m a hit the
-    superellipse misses. Along it they reach 6 + 1 = 7 m: at (8, 2) the boxes are apart but the
-    centre is inside the superellipse (0.39 + 0.31 < 1), still a hit; at (8, 2.9) neither. With
-    the two boxes' sizes swapped the first probe would overlap (6 + 1 > 4.6)."""
-    truck = {"car_heading": 0.5, "car_size": (12.0, 2.5)}
-    assert _probe_hit((0.0, 4.6), 0.5 * math.pi, **truck) is None
-    assert _probe_hit((0.0, 3.4), 0.5 * math.pi, **truck) == (7, 11)
-    assert _probe_hit((8.0, 2.0), 0.5 * math.pi, **truck) == (7, 11)
-    assert _probe_hit((8.0, 2.9), 0.5 * math.pi, **truck) is None
-
-
-def test_oriented_boxes_overlap_matches_the_corner_test_and_counts_touching():
-    from planner.types import box_corners, oriented_boxes_overlap
-
-    rng = np.random.default_rng(3)
-    K = 400
-    d = rng.uniform(-7.0, 7.0, size=(K, 2))
-    he, ho = rng.uniform(-math.pi, math.pi, size=(2, K))
-    got = oriented_boxes_overlap(d, he, (2.5, 1.0), ho, (3.0, 1.2))
-
-    def corners_overlap(a, b):  # the projections of both boxes' corners on each edge normal
-        ca_, cb = box_corners(*a), box_corners(*b)
-        for h in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
-            axis = np.array([math.cos(h), math.sin(h)])
-            pa, pb = ca_ @ axis, cb @ axis
-            if pa.max() < pb.min() or pb.max() < pa.min():
-                return False
-        return True
-
-    want = [corners_overlap((d[k, 0], d[k, 1], he[k], 5.0, 2.0), (0.0, 0.0, ho[k], 6.0, 2.4)) for k in range(K)]
-    assert got.tolist() == want
-    assert 0 < got.sum() < K  # both outcomes exercised
-    # Two aligned 4 x 2 boxes 4 m apart touch end to end: overlapping, as boxes_overlap says.
-    zero = np.zeros(1)
-    assert oriented_boxes_overlap(np.array([[4.0, 0.0]]), zero, (2.0, 1.0), zero, (2.0, 1.0))[0]
-    assert not oriented_boxes_overlap(np.array([[4.001, 0.0]]), zero, (2.0, 1.0), zero, (2.0, 1.0))[0]
-    assert boxes_overlap((4.0, 0.0, 0.0, 4.0, 2.0), (0.0, 0.0, 0.0, 4.0, 2.0))
+    X[:, :2] = 1e4  # far from everything
+    X[11, :2] = data.slot_xy[10, j] + np.array([0.0, 2.6])  # the car heads along +x
+    assert planner._planned_hit(X, data) is None
+    assert planner._planned_hit(X, data, axes_scale=_SUPER) == (7, 11)
 
 
 # -- lateral-acceleration limit ----------------------------------------------------------------
@@ -619,7 +555,7 @@ def test_only_likely_forecasts_count_as_a_planned_hit():
     planner.plan(lane_input(0.0, EgoState(0.0, 0.0, 0.0, 15.0), (car,), straight_lanes(1), CommandKind.KEEP_LANE))
     data = planner.last_problem
     assert {key for key in data.slot_keys} == {(5, 0), (5, 1)}
-    line = np.column_stack([15.0 * np.concatenate([[0.0], t]), np.zeros(n + 1), np.zeros(n + 1)])  # x, y, heading
+    line = np.column_stack([15.0 * np.concatenate([[0.0], t]), np.zeros(n + 1)])
     assert planner._planned_hit(line, data) is None
     oid, stage = planner._planned_hit(line, data, likely_only=False)
     assert oid == 5 and 0.1 * stage == pytest.approx(40.0 / 15.0 - 5.0 * 2 ** 0.25 / 15.0, abs=0.15)
