@@ -343,10 +343,16 @@ def oriented_boxes_overlap(d: np.ndarray, heading_a: np.ndarray, half_a, heading
     touching counts as overlapping). d (K, 2) [m]: A's centre minus B's; heading_a, heading_b
     (K,) [rad]; half_a, half_b (2,) [m]: each box's half-length and half-width, the same for every
     row. Rows whose centres are farther apart than the two boxes' circumradii are answered without
-    the axes (in a planner's horizon, most are)."""
-    out = np.zeros(d.shape[0], dtype=bool)
+    the axes (in a planner's horizon, most are). A row with a non-finite number (or any box size
+    not finite) counts as overlapping: a collision check must not pass a diverged plan (the
+    corner-projection test this replaced answered so; `pipeline.planning_metrics` counts a NaN
+    plan as a collision by it)."""
     (la, wa), (lb, wb) = half_a, half_b
-    near = np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 <= (math.hypot(la, wa) + math.hypot(lb, wb)) ** 2)
+    if not all(math.isfinite(v) for v in (la, wa, lb, wb)):
+        return np.ones(d.shape[0], dtype=bool)
+    finite = np.isfinite(d).all(axis=1) & np.isfinite(heading_a) & np.isfinite(heading_b)
+    out = ~finite
+    near = np.flatnonzero(finite & (d[:, 0] ** 2 + d[:, 1] ** 2 <= (math.hypot(la, wa) + math.hypot(lb, wb)) ** 2))
     if near.size == 0:
         return out
     dx, dy, ha, hb = d[near, 0], d[near, 1], heading_a[near], heading_b[near]

@@ -38,3 +38,14 @@ def test_touching_boxes_overlap():
     assert not oriented_boxes_overlap(np.array([[4.001, 0.0]]), zero, (2.0, 1.0), zero, (2.0, 1.0))[0]
     assert boxes_overlap((0.0, 3.4, math.pi / 2, 5.0, 2.0), (0.0, 0.0, 0.0, 5.0, 2.0))  # 2.5 + 1 = 3.5 across
     assert not boxes_overlap((0.0, 3.6, math.pi / 2, 5.0, 2.0), (0.0, 0.0, 0.0, 5.0, 2.0))
+
+
+def test_a_box_with_a_non_finite_number_counts_as_overlapping():
+    """A diverged plan (NaN position or heading) must not pass a collision check: counted as a
+    hit, as the corner-projection test always answered; the finite rows are unaffected."""
+    d = np.array([[np.nan, 0.0], [100.0, 0.0], [100.0, 0.0], [0.0, 0.0], [1.0, 0.0]])
+    ha = np.array([0.0, np.nan, 0.0, 0.0, np.nan])  # the last: near, its heading NaN
+    assert oriented_boxes_overlap(d, ha, (2.5, 1.0), np.zeros(5), (2.5, 1.0)).tolist() == [True, True, False, True, True]
+    assert oriented_boxes_overlap(d[2:4], ha[2:4], (np.nan, 1.0), np.zeros(2), (2.5, 1.0)).tolist() == [True, True]
+    assert boxes_overlap((np.nan, 0.0, 0.0, 5.0, 2.0), (100.0, 0.0, 0.0, 5.0, 2.0))
+    assert boxes_overlap((0.0, 0.0, 0.0, np.nan, 2.0), (100.0, 0.0, 0.0, 5.0, 2.0))
