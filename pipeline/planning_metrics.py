@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from planner.types import boxes_overlap, path_headings
+from planner.types import oriented_boxes_overlap, path_headings
 
 EGO_LENGTH_M = 5.0
 EGO_WIDTH_M = 2.0
@@ -35,27 +35,28 @@ def first_collision_step(plan: np.ndarray, boxes: np.ndarray, box_mask: np.ndarr
                          agent_future_mask: np.ndarray) -> int | None:
     """The first 0-based step at which the planned ego box (plan (S, 2), heading from its own
     motion, starting along +x) overlaps a ground-truth agent's box at that agent's logged future
-    position (heading from its own motion, else its logged yaw), or None.
+    position (heading from its own motion, else its logged yaw), or None: the earliest over all
+    agents. An agent counts up to its first unlogged step.
 
     boxes (G, >=7) [x, y, z, l, w, h, yaw, ...] now; agent_future (G, S, 2), masks (G,), (G, S)."""
     S = plan.shape[0]
     ego_h = path_headings(plan, np.zeros(2), 0.0)
     reach = np.hypot(plan[:, 0], plan[:, 1]).max() + 15.0
+    first: int | None = None
     for g in np.nonzero(box_mask)[0]:
         if math.hypot(boxes[g, 0], boxes[g, 1]) > reach + 30.0:
             continue
         fut = agent_future[g]
         m = agent_future_mask[g]
+        logged = S if m[:S].all() else int(np.argmin(m[:S]))  # steps before the first unlogged one
+        if logged == 0:
+            continue
         h_ag = path_headings(np.where(m[:, None], fut, boxes[g, None, :2]), boxes[g, :2], float(boxes[g, 6]))
-        length, width = float(boxes[g, 3]), float(boxes[g, 4])
-        for k in range(S):
-            if not m[k]:
-                break
-            if abs(fut[k, 0] - plan[k, 0]) > 8.0 or abs(fut[k, 1] - plan[k, 1]) > 5.0:
-                continue
-            if boxes_overlap((plan[k, 0], plan[k, 1], ego_h[k], EGO_LENGTH_M, EGO_WIDTH_M), (fut[k, 0], fut[k, 1], h_ag[k], length, width)):
-                return k
-    return None
+        hits = np.flatnonzero(oriented_boxes_overlap(plan[:logged] - fut[:logged], ego_h[:logged], (0.5 * EGO_LENGTH_M, 0.5 * EGO_WIDTH_M),
+                                                     h_ag[:logged], (0.5 * float(boxes[g, 3]), 0.5 * float(boxes[g, 4]))))
+        if hits.size and (first is None or hits[0] < first):
+            first = int(hits[0])
+    return first
 
 
 def command_clips(episode: np.ndarray, frame: np.ndarray, command: np.ndarray) -> list[np.ndarray]:

@@ -34,6 +34,36 @@ def test_first_collision_step_with_a_stopped_car():
     assert first_collision_step(_path(5.0), boxes, np.array([True, True]), fut, mask) is None
 
 
+def test_first_collision_step_is_the_earliest_over_all_agents():
+    """The car listed first is hit later (step 12, 30 m ahead) than the one listed second (15 m
+    ahead: the ego centre at 10 m, t = 0.5 s -> step 4); the answer is the earlier, whatever the
+    order. A truck's half-length (8 m) plus the ego's reaches past 8 m: its overlap counts too.
+    An agent counts only up to its first unlogged step."""
+    plan = _path(20.0)
+    boxes = np.zeros((2, 10))
+    boxes[0, :7] = [30.0, 0.0, 0, 5.0, 2.0, 1.5, 0.0]
+    boxes[1, :7] = [15.0, 0.0, 0, 5.0, 2.0, 1.5, 0.0]
+    fut = np.stack([np.tile([30.0, 0.0], (30, 1)), np.tile([15.0, 0.0], (30, 1))])
+    mask = np.ones((2, 30), bool)
+    assert first_collision_step(plan, boxes, np.array([True, True]), fut, mask) == 4
+    assert first_collision_step(plan, boxes[::-1], np.array([True, True]), fut[::-1], mask) == 4
+    mask[1, 3] = False  # the near car unlogged from step 3 on: only the far one counts
+    assert first_collision_step(plan, boxes, np.array([True, True]), fut, mask) == 12
+    truck = np.zeros((1, 10))
+    truck[0, :7] = [30.0, 0.0, 0, 16.0, 2.5, 3.0, 0.0]  # its rear at 22 m: touched with the ego centre at 19.5 m
+    tfut = np.tile([30.0, 0.0], (1, 30, 1))
+    assert first_collision_step(plan, truck, np.array([True]), tfut, np.ones((1, 30), bool)) == 9
+
+
+def test_a_diverged_plan_counts_as_a_collision():
+    plan = _path(20.0)
+    plan[5:] = np.nan
+    boxes = np.zeros((1, 10))
+    boxes[0, :7] = [60.0, 0.0, 0, 5.0, 2.0, 1.5, 0.0]
+    fut = np.tile([60.0, 0.0], (1, 30, 1))
+    assert first_collision_step(plan, boxes, np.array([True]), fut, np.ones((1, 30), bool)) == 5
+
+
 def test_command_clips_and_fcp():
     episode = np.array([0, 0, 0, 0, 1, 1, 1])
     frame = np.array([2, 3, 4, 5, 2, 3, 4])
