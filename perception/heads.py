@@ -223,17 +223,25 @@ def sample_features(flat_all: torch.Tensor, offsets: torch.Tensor, level_hw: tor
     x0, y0 = x0.long(), y0.long()
     bidx = torch.arange(B).view(B, 1, 1, 1, 1)
     base = offsets.view(1, T, 1, 1, L) + (bidx * num_cameras + cam[..., None]) * (hl * wl)
-    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], dim=-1)  # (B, T, M, P, L, 4)
-    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], dim=-1)
-    xs = torch.minimum(xs.clamp_min(0), wl[..., None] - 1)
-    ys = torch.minimum(ys.clamp_min(0), hl[..., None] - 1)
+    # Border padding: the corner indices clamped into the level (integer arithmetic on the
+    # (B, T, M, P, L) grids, then stacked: broadcasting over a trailing 4 is several times slower).
+    xa, xb = torch.minimum(x0.clamp_min(0), wl - 1), torch.minimum((x0 + 1).clamp_min(0), wl - 1)
+    row_a = base + torch.minimum(y0.clamp_min(0), hl - 1) * wl
+    row_b = base + torch.minimum((y0 + 1).clamp_min(0), hl - 1) * wl
     wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1) * weights[..., None]
-    idx = base[..., None] + ys * wl[..., None] + xs  # (B, T, M, P, L, 4)
+    idx = torch.stack([row_a + xa, row_a + xb, row_b + xa, row_b + xb], dim=-1)  # (B, T, M, P, L, 4)
     idx = idx.permute(0, 2, 1, 3, 4, 5).reshape(-1)  # (B, M, T, P, L, 4) order
     groups = B * M * (T if per_frame else 1)  # one weighted sum per query (and frame)
-    vals = flat_all.index_select(0, idx).reshape(groups, -1, flat_all.shape[1])
-    wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(groups, 1, -1)
-    return torch.bmm(wts, vals).reshape(B, M, T, -1) if per_frame else torch.bmm(wts, vals).reshape(B, M, -1)
+    wts = wts.permute(0, 2, 1, 3, 4, 5).reshape(groups, -1)
+    if torch.is_grad_enabled():
+        vals = flat_all.index_select(0, idx).reshape(groups, -1, flat_all.shape[1])
+        summed = torch.bmm(wts[:, None], vals)
+    else:
+        # Inference: embedding_bag gathers and sums in one pass, without the (groups, samples, C)
+        # copy the bmm reads (3.3 -> 0.5 ms per decoder layer on one thread here; the same sum
+        # up to float rounding, ~1e-5). Training keeps the gather + bmm it was trained with.
+        summed = F.embedding_bag(idx.view(groups, -1), flat_all, mode="sum", per_sample_weights=wts)
+    return summed.reshape(B, M, T, -1) if per_frame else summed.reshape(B, M, -1)
 
 
 def relative_transforms(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env.road.lane import StraightLane
 
 from sims.types import LaneIndex, VehicleState
 
@@ -235,7 +236,16 @@ class RoadMap:
             sel = np.flatnonzero(seg_of == k)
             local = s_values[sel] - offsets[k]
             last = k == len(sequence) - 1
-            for j, ls in zip(sel, local):
+            if type(lane) is StraightLane:
+                # The loop below, vectorised (the same arithmetic per sample: start + s direction
+                # + 0 lateral, exactly); only samples extrapolated past the last lane's end stay in it.
+                inside = ~(last & (local > lane.length))
+                points[sel[inside]] = lane.start + local[inside, None] * lane.direction + 0.0 * lane.direction_lateral
+                heads[sel[inside]] = lane.heading
+                looped = zip(sel[~inside], local[~inside])
+            else:
+                looped = zip(sel, local)
+            for j, ls in looped:
                 if last and ls > lane.length:
                     # Straight extrapolation past the end of the known lanes.
                     h = lane.heading_at(lane.length)

@@ -21,6 +21,35 @@ def test_backbone_levels():
     assert [tuple(f.shape) for f in feats] == [(2, 32, 16, 32), (2, 32, 8, 16), (2, 32, 4, 8), (2, 32, 2, 4)]
 
 
+def test_backbone_inference_folds_batch_norm_and_keeps_any_input_layout():
+    # With grad off in eval mode the conv + batch-norm pairs run as folded convs (cached until a
+    # weight or running statistic changes); the normalisation runs in contiguous NCHW whatever
+    # the caller's layout. Same features as the plain eval path, for both layouts.
+    torch.manual_seed(0)
+    net = Backbone(channels=(16, 24, 48, 64, 96), embed_dim=32).eval()
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.normal_(0.0, 0.3)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.normal_(0.0, 0.1)
+    hwc = (torch.rand(2, 64, 128, 3) * 255).round() / 255
+    channels_last = hwc.permute(0, 3, 1, 2)  # what inference passes (a permuted HWC image)
+    assert channels_last.is_contiguous(memory_format=torch.channels_last) and not channels_last.is_contiguous()
+    plain = net(channels_last.contiguous())  # grad on: the unfolded modules
+    for images in (channels_last, channels_last.contiguous()):
+        with torch.no_grad():
+            folded = net(images)
+        for a, b in zip(folded, plain):
+            assert torch.allclose(a, b.detach(), atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        net.stem[1].running_var.mul_(4.0)  # in place, as load_state_dict does
+        changed = net(channels_last)
+    assert not torch.allclose(changed[0], folded[0], atol=1e-3)
+    assert torch.allclose(changed[0], net(channels_last)[0].detach(), atol=1e-5, rtol=1e-5)
+
+
 @pytest.mark.parametrize("boundary", [0, 16, 100, 191])
 def test_partition_identity_sizes_round_trip(boundary):
     ring = torch.randn(2, 5, 4, 192)
@@ -406,6 +435,32 @@ def test_per_frame_sampling_sums_to_the_summed_sampling():
     only_last[:, :-1] = 0
     part = sample_features(flat, offsets, level_hw, uv, cam, only_last, per_frame=True, **kw)
     assert torch.count_nonzero(part[:, :, :-1]) == 0 and torch.allclose(part[:, :, -1], split[:, :, -1], atol=1e-5)
+
+
+@pytest.mark.parametrize("per_frame", [False, True])
+def test_sampling_inference_path_equals_the_training_path(per_frame):
+    # Grad off: one embedding_bag (gather and weighted sum in one pass); grad on: the gather and
+    # batched matrix product the model trains with. Points beyond the image edges included
+    # (border padding clamps their corners into the level).
+    from perception.heads import sample_features
+
+    torch.manual_seed(1)
+    B, T, M, P, L, N, C = 2, 3, 5, 4, 3, 6, 8
+    level_hw = torch.tensor([[8, 16], [4, 8], [2, 4]])
+    sizes = [B * N * int(h) * int(w) for h, w in level_hw]
+    per_frame_rows = sum(sizes)
+    offsets = torch.tensor([[t * per_frame_rows + sum(sizes[:lvl]) for lvl in range(L)] for t in range(T)])
+    flat = torch.randn(T * per_frame_rows, C, requires_grad=True)
+    uv = (torch.rand(B, T, M, P, 2) * 1.4 - 0.2) * torch.tensor([128.0, 64.0])
+    cam = torch.randint(0, N, (B, T, M, P))
+    w = torch.rand(B, T, M, P, L)
+    kw = dict(num_cameras=N, image_size=(64, 128), per_frame=per_frame)
+    trained = sample_features(flat, offsets, level_hw, uv, cam, w, **kw)
+    assert trained.requires_grad
+    with torch.no_grad():
+        inferred = sample_features(flat, offsets, level_hw, uv, cam, w, **kw)
+    assert inferred.shape == trained.shape
+    assert torch.allclose(inferred, trained.detach(), atol=1e-5, rtol=1e-5)
 
 
 def test_concat_frame_fusion_trains_and_keeps_the_sum_models_parameters(small_config, batch):
