@@ -26,11 +26,16 @@ def _folded_conv_bn(owner: nn.Module, conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tu
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         return conv.weight * scale.view(-1, 1, 1, 1), bn.bias - bn.running_mean * scale
 
-    return cached_on_parameters(owner, "folded_conv_bn", (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var), build)
+    # num_batches_tracked: a train-mode forward updates the running statistics without bumping
+    # their versions; its counter's add_ does.
+    return cached_on_parameters(owner, "folded_conv_bn", (conv.weight, bn.weight, bn.bias, bn.running_mean,
+                                                          bn.running_var, bn.num_batches_tracked), build)
 
 
-def _folding(module: nn.Module) -> bool:
-    return not module.training and not torch.is_grad_enabled()
+def _folding(module: nn.Module, bn: nn.BatchNorm2d) -> bool:
+    """Fold only where the batch norm itself uses its running statistics (eval mode, tracked, affine)."""
+    return (not module.training and not bn.training and not torch.is_grad_enabled()
+            and bn.affine and bn.track_running_stats)
 
 
 class _ConvBN(nn.Sequential):
@@ -40,7 +45,7 @@ class _ConvBN(nn.Sequential):
         super().__init__(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not _folding(self):
+        if not _folding(self, self[1]):
             return super().forward(x)
         conv = self[0]
         weight, bias = _folded_conv_bn(self, conv, self[1])
@@ -59,7 +64,7 @@ class _Block(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.down(x)
-        if _folding(self):
+        if _folding(self, self.bn):
             weight, bias = _folded_conv_bn(self, self.pw, self.bn)
             return F.relu(x + F.conv2d(self.dw(x), weight, bias))
         return F.relu(x + self.bn(self.pw(self.dw(x))))

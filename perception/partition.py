@@ -215,8 +215,11 @@ def cached_on_parameters(owner: nn.Module, key: object, params, build):
     only, so a hit costs no module attribute lookups: this runs several times per frame)."""
     cache = owner.__dict__.setdefault("_parameter_cache", {})
     hit = cache.get(key)
+    # Given as a tuple, the tensors must also be the ones cached from (a buffer reassigned to a
+    # new tensor registers no parameter). Writes through `.data` are not seen.
     if (hit is not None and hit[0] == _parameter_registrations[0]
-            and all(p._version == v and p.data_ptr() == d for p, v, d in hit[1])):
+            and all(p._version == v and p.data_ptr() == d for p, v, d in hit[1])
+            and (callable(params) or all(p is q for (p, _, _), q in zip(hit[1], params)))):
         return hit[2]
     ps = tuple(params() if callable(params) else params)
     with torch.no_grad():

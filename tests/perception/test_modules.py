@@ -34,20 +34,44 @@ def test_backbone_inference_folds_batch_norm_and_keeps_any_input_layout():
                 m.running_var.uniform_(0.5, 2.0)
                 m.weight.uniform_(0.5, 1.5)
                 m.bias.normal_(0.0, 0.1)
+        net.stem[1].running_var[::4] = 1e-4  # near eps (1e-5): a fold without eps would show
+        net.stem[1].weight[::4] = 0.01
     hwc = (torch.rand(2, 64, 128, 3) * 255).round() / 255
     channels_last = hwc.permute(0, 3, 1, 2)  # what inference passes (a permuted HWC image)
     assert channels_last.is_contiguous(memory_format=torch.channels_last) and not channels_last.is_contiguous()
-    plain = net(channels_last.contiguous())  # grad on: the unfolded modules
-    for images in (channels_last, channels_last.contiguous()):
-        with torch.no_grad():
-            folded = net(images)
-        for a, b in zip(folded, plain):
-            assert torch.allclose(a, b.detach(), atol=1e-5, rtol=1e-5)
+
+    def plain():  # grad on: the unfolded modules
+        return [f.detach() for f in net(channels_last.contiguous())]
+
+    def assert_folded_equals(reference):
+        for images in (channels_last, channels_last.contiguous()):
+            with torch.no_grad():
+                folded = net(images)
+            for a, b in zip(folded, reference):
+                assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+        return folded
+
+    folded = assert_folded_equals(plain())
+    assert "folded_conv_bn" in net.stem.__dict__["_parameter_cache"]  # the fast path ran
+    assert all("folded_conv_bn" in stage.__dict__["_parameter_cache"] for stage in net.stages)
     with torch.no_grad():
         net.stem[1].running_var.mul_(4.0)  # in place, as load_state_dict does
-        changed = net(channels_last)
+    changed = assert_folded_equals(plain())
     assert not torch.allclose(changed[0], folded[0], atol=1e-3)
-    assert torch.allclose(changed[0], net(channels_last)[0].detach(), atol=1e-5, rtol=1e-5)
+    # A train-mode forward moves the running statistics without bumping their versions.
+    net.train()
+    with torch.no_grad():
+        net(channels_last)
+    net.eval()
+    assert_folded_equals(plain())
+    net.stages[0].bn.running_mean = torch.full_like(net.stages[0].bn.running_mean, 0.5)  # reassigned
+    assert_folded_equals(plain())
+    # A batch norm back in train mode inside an eval-mode model uses batch statistics: no fold.
+    net.stem[1].train()
+    with torch.no_grad():
+        batch_stats = net(channels_last)
+    assert torch.allclose(batch_stats[0], net(channels_last)[0].detach(), atol=1e-5)
+    assert not torch.allclose(batch_stats[0], changed[0], atol=1e-3)
 
 
 @pytest.mark.parametrize("boundary", [0, 16, 100, 191])
@@ -461,6 +485,43 @@ def test_sampling_inference_path_equals_the_training_path(per_frame):
         inferred = sample_features(flat, offsets, level_hw, uv, cam, w, **kw)
     assert inferred.shape == trained.shape
     assert torch.allclose(inferred, trained.detach(), atol=1e-5, rtol=1e-5)
+
+
+def test_sampling_equals_bilinear_grid_sample_with_border_padding():
+    # sample_features against torch's own bilinear sampling (align_corners=False, border
+    # padding) of each frame's and level's map at each point's camera, weighted and summed.
+    import torch.nn.functional as F
+
+    from perception.heads import sample_features
+
+    torch.manual_seed(2)
+    B, T, M, P, N, C = 2, 2, 3, 4, 6, 5
+    level_hw = torch.tensor([[8, 16], [4, 8], [2, 4]])
+    L = level_hw.shape[0]
+    sizes = [B * N * int(h) * int(w) for h, w in level_hw]
+    per_frame_rows = sum(sizes)
+    offsets = torch.tensor([[t * per_frame_rows + sum(sizes[:lvl]) for lvl in range(L)] for t in range(T)])
+    flat = torch.randn(T * per_frame_rows, C)
+    H, W = 64, 128
+    uv = (torch.rand(B, T, M, P, 2) * 1.4 - 0.2) * torch.tensor([float(W), float(H)])
+    cam = torch.randint(0, N, (B, T, M, P))
+    w = torch.rand(B, T, M, P, L)
+    expected = torch.zeros(B, M, C)
+    for t in range(T):
+        for lvl, (h, wl) in enumerate(level_hw.tolist()):
+            start = int(offsets[t, lvl])
+            maps = flat[start:start + B * N * h * wl].reshape(B * N, h, wl, C).permute(0, 3, 1, 2)
+            which = (torch.arange(B).view(B, 1, 1) * N + cam[:, t]).reshape(-1)  # (B M P,)
+            grid = (uv[:, t] / torch.tensor([float(W), float(H)]) * 2 - 1).reshape(-1, 1, 1, 2)
+            sampled = F.grid_sample(maps[which], grid, mode="bilinear", padding_mode="border", align_corners=False)
+            sampled = sampled.reshape(B, M, P, C)
+            expected += (sampled * w[:, t, :, :, lvl, None]).sum(2)
+    kw = dict(num_cameras=N, image_size=(H, W))
+    with torch.no_grad():
+        inferred = sample_features(flat, offsets, level_hw, uv, cam, w, **kw)
+    trained = sample_features(flat.requires_grad_(), offsets, level_hw, uv, cam, w, **kw)
+    assert torch.allclose(inferred, expected, atol=1e-5)
+    assert torch.allclose(trained.detach(), expected, atol=1e-5)
 
 
 def test_concat_frame_fusion_trains_and_keeps_the_sum_models_parameters(small_config, batch):
