@@ -279,3 +279,28 @@ def test_a_lane_change_on_a_ring_ends_on_the_outer_lane_past_the_segment_end():
     np.testing.assert_allclose(np.cos(settled.forecasts[0].headings[past] - ring_heading), 1.0, atol=1e-9)
     phases = np.arctan2(pts[past, 1], pts[past, 0]) % (2 * np.pi)
     assert np.any(phases > np.pi / 2)  # some of them on the next arc
+
+
+def test_sampled_paths_on_straight_lanes_equal_the_per_sample_lane_positions():
+    # sample_path computes straight lanes' samples in one array expression: exactly the
+    # positions and headings highway-env's lanes give sample by sample, before a lane's start,
+    # across segments (the slanted ramp included) and extrapolated past the last lane's end.
+    road = _exit_road()
+    cases = [(("a", "b", 1), (("b", "c", 1), ("c", "d", 1)), np.array([-5.0, 4.0]), 10.0, 120.0),
+             (("b", "c", 1), (("c", "x", 0),), np.array([150.0, 4.0]), 10.0, 220.0),  # past the ramp's end
+             (("c", "d", 0), (), np.array([390.0, 0.0]), 10.0, 60.0)]
+    for start, then, xy, behind, ahead in cases:
+        path = road.sample_path(start, then, xy, behind, ahead)
+        s0, _ = road.lane(start).local_coordinates(xy)
+        offsets = np.concatenate([[0.0], np.cumsum([road.lane(idx).length for idx in path.lanes])])
+        for j, s in enumerate(np.asarray(path.s) + s0):
+            k = min(max(int(np.searchsorted(offsets, s, side="right")) - 1, 0), len(path.lanes) - 1)
+            lane, ls = road.lane(path.lanes[k]), s - offsets[k]
+            if k == len(path.lanes) - 1 and ls > lane.length:
+                h = lane.heading_at(lane.length)
+                expected = lane.position(lane.length, 0.0) + (ls - lane.length) * np.array([np.cos(h), np.sin(h)])
+            else:
+                h = lane.heading_at(max(ls, 0.0))
+                expected = lane.position(ls, 0.0)
+            assert np.array_equal(path.points[j], expected), (start, j)
+            assert path.headings[j] == h
