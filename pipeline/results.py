@@ -40,7 +40,8 @@ RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "se
 
 # Stack config keys that say how a run is executed, not what it computes, by config section:
 # runs that differ only in them are the same run (a folder resumes, seed chunks pool).
-# perception.threads: torch's thread count gives bit-identical detections (README, stop 39).
+# perception.threads: torch's thread count gives bit-identical detections (docs/history.md, stop
+# 39; rechecked at stop 40; `egoflow bench`'s threads_switch is the check on another machine).
 EXECUTION_ONLY_KEYS = {"perception": ("threads",)}
 
 

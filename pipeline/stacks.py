@@ -78,8 +78,9 @@ class PerceptionStackConfig:
     partition (False: fixed start point and sizes, the ablation); threads: torch CPU threads for
     the perception, 0 (the default) = auto, every core this process may use shared out among
     the episodes run at once (`perception_threads`). The thread count does not change the
-    detections (bit-identical with 1 and 2 threads on this machine, README stop 39), so it is
-    not part of a run's identity (`pipeline.results.EXECUTION_ONLY_KEYS`)."""
+    detections (bit-identical with 1 and 2 threads on this machine, docs/history.md stop 39,
+    rechecked at stop 40), so it is not part of a run's identity
+    (`pipeline.results.EXECUTION_ONLY_KEYS`)."""
 
     checkpoint: str = "checkpoints/flowad/model.pt"
     score_threshold: float = 0.3
@@ -385,7 +386,7 @@ def perception_threads(threads: int, concurrent_episodes: int = 1) -> int:
     the cores this process may use (its CPU affinity) divided among concurrent_episodes, the
     episodes that run at once on them (evaluate's --workers), at least 1. Why auto: on this
     2-core machine the perception is the step's largest stage, and runs one episode at a
-    time on both cores faster (`egoflow bench`, case threads_switch; README, stop 39)."""
+    time on both cores faster (`egoflow bench`, case threads_switch; docs/history.md, stop 39)."""
     if threads < 0 or concurrent_episodes < 1:
         raise ValueError(f"perception threads must be >= 0 and concurrent episodes >= 1, got {threads}, {concurrent_episodes}")
     if threads:

@@ -1281,7 +1281,7 @@ class MpcPlanner:
         test OR the two cars' oriented boxes overlapping at each stage (their planned and
         forecast headings, `planner.types.oriented_boxes_overlap`), with `_escape`'s margin
         dropped for it. `mpc-gt` crashed 6 of 160 against 6, `full` 6 of 80 against 2 (the four
-        new ones at the junctions, the roundabout and highway-dense; README, stop 39)."""
+        new ones at the junctions, the roundabout and highway-dense; docs/history.md, stop 39)."""
         n = min(self.nlp.n, X.shape[0] - 1)
         weights = data.p[self.nlp.param_slices["slot_weight"]]
         pos = X[1:n + 1, :2]
