@@ -306,26 +306,69 @@ class LocalAggregation(nn.Module):
         return units_from_ring_order(out)
 
     def _forward_inference(self, units: torch.Tensor) -> torch.Tensor:
-        """`forward` without grad in fewer calls (the same formula): every unit's window is
-        gathered channels-last in one index_select (ring order, wrap and window folded into one
-        index), the reduction over the window is one matrix product, and one more index_select
-        puts the units back in halves order. Returns (B, C, h, 2, Kh, P) as a permuted view."""
+        """`forward` without grad: the same formula up to float rounding, in fewer and smaller
+        calls (at this size each call's fixed cost, not its arithmetic, is the price).
+
+        * Every unit's window is gathered channels-last in one index_select, window position
+          major: (B h, n P, U, C), so that the reduction over the window is one batched matrix
+          product over B h on a contiguous view (a (P, n P) matrix broadcast over (U, n P, C)
+          windows makes torch transpose them into a copy first), and the windows come out in
+          halves order.
+        * With attention, each of the U P distinct columns sits in n windows, so its norm and
+          q/k/v projections run once per column instead of once per window:
+          W (x_n + pos_j) + b = W x_n + (W pos_j + b), the per-position half cached with the
+          1/sqrt(d) logit scale folded into the q rows.
+        * The reduction goes before the output projection, which is linear:
+          R (x + W_o a + b_o) + b_r = R x + W_o (R a) + (R 1) b_o + b_r.
+
+        Returns (B, C, h, 2, Kh, P) as a permuted view."""
         B, C, h, two, Kh, P = units.shape
         U, nP = two * Kh, self.n * P
-        window, to_halves = self._indices(Kh, P)
-        x = units.permute(0, 2, 3, 4, 5, 1).reshape(B * h, U * P, C).index_select(1, window).view(B * h * U, nP, C)
+        G = B * h
+        window = self._window_index(Kh, P)
+        cols = units.permute(0, 2, 3, 4, 5, 1).reshape(G, U * P, C)  # distinct columns, halves order
+        x = cols.index_select(1, window).view(G, nP, U * C)
+        R = self.reduce.weight.expand(G, P, nP)  # bmm, not a broadcast matmul (which transposes x into a copy)
+        y = torch.bmm(R, x)  # (B h, P, U C): R x
         if self.attention:
-            xn = self.norm(x)
-            q = xn + self.pos
-            x = x + self.attn(q, q, xn)
-        y = torch.matmul(self.reduce.weight, x).add_(self.reduce.bias[:, None])  # (B h U, P, C), ring order
-        y = y.view(B, h, U, P, C).index_select(2, to_halves)
-        return y.view(B, h, two, Kh, P, C).permute(0, 5, 1, 2, 3, 4)
+            w_qkv, b_window, w_out_t, b_reduced = self._fused_attention()
+            z = F.linear(self.norm(cols), w_qkv).index_select(1, window).view(G, nP, U, 3 * C).add_(b_window)
+            a = _window_attention(*z.split(C, dim=-1), self.attn.heads)  # (B h, n P, U, C)
+            ra = torch.bmm(R, a.view(G, nP, U * C)).view(-1, C)  # R a
+            y = torch.addmm(y.view(G, P, U, C).add_(b_reduced).view(-1, C), ra, w_out_t)
+        else:
+            y = y.view(G, P, U, C).add_(self.reduce.bias[:, None, None])
+        return y.view(B, h, P, two, Kh, C).permute(0, 5, 1, 3, 4, 2)
 
-    def _indices(self, Kh: int, P: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(window (U n P,), to_halves (U,)) long: for ring-order unit u and window column j, the
-        halves-order column (half Kh P + k P + p) that `forward`'s ring order, wrap padding and
-        unfold put there; and the ring-order unit of each halves-order unit."""
+    def _fused_attention(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Inference constants of the window attention, cached until a parameter changes:
+        w_qkv (3C, C) the stacked q, k, v weights (q scaled by 1/sqrt(d)); b_window (n P, 1, 3C)
+        per window position the q/k biases with the position embedding folded in (q scaled
+        alike) and the v bias; w_out_t (C, C) the output weight transposed; b_reduced (P, 1, C)
+        = (R 1) b_o + b_r."""
+        a = self.attn
+        params = lambda: (self.pos, self.reduce.weight, self.reduce.bias) + tuple(
+            p for lin in (a.q, a.k, a.v, a.out) for p in (lin.weight, lin.bias))
+
+        def build():
+            C = self.pos.shape[1]
+            scale = torch.ones(3 * C)
+            scale[:C] = (C // a.heads) ** -0.5
+            w_qkv = torch.cat([a.q.weight, a.k.weight, a.v.weight])
+            b_qkv = torch.cat([a.q.bias, a.k.bias, a.v.bias])
+            qk = slice(0, 2 * C)
+            b_window = b_qkv.expand(self.pos.shape[0], -1).clone()
+            b_window[:, qk] += F.linear(self.pos, w_qkv[qk])
+            b_reduced = self.reduce.weight.sum(1, keepdim=True) * a.out.bias + self.reduce.bias[:, None]
+            return ((w_qkv * scale[:, None]).contiguous(), (b_window * scale)[:, None], a.out.weight.t().contiguous(),
+                    b_reduced[:, None])
+
+        return cached_on_parameters(self, "window_attention", params, build)
+
+    def _window_index(self, Kh: int, P: int) -> torch.Tensor:
+        """(n P U,) long, window position major: entry (j, u) is the halves-order column
+        (half Kh P + k P + p) that `forward`'s ring order, wrap padding and unfold put at column
+        j of the window of unit u (u in halves order)."""
         cache = self.__dict__.setdefault("_index_cache", {})
         key = (Kh, P)
         if key not in cache:
@@ -333,10 +376,23 @@ class LocalAggregation(nn.Module):
             ring_unit = torch.arange(U)
             halves_of_ring = torch.where(ring_unit < Kh, Kh - 1 - ring_unit, ring_unit)  # [L_{Kh-1}..L_0, R_0..]
             col = (ring_unit[:, None] * P - (self.n // 2) * P + torch.arange(self.n * P)[None]) % (U * P)
-            window = (halves_of_ring[col // P] * P + col % P).reshape(-1)
-            # Reversing the left half is its own inverse: the same permutation maps back.
-            cache[key] = (window, halves_of_ring)
+            window = halves_of_ring[col // P] * P + col % P  # (U in ring order, n P)
+            # Reversing the left half is its own inverse: the same permutation lists the windows
+            # in halves order.
+            cache[key] = window[halves_of_ring].t().reshape(-1)
         return cache[key]
+
+
+def _window_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> torch.Tensor:
+    """Attention over dim 1 of (G, L, U, D) tensors, separately for every (g, u), q already
+    scaled by 1/sqrt(d): the broadcast path of `attention` in the window-position-major layout
+    of `LocalAggregation._forward_inference` (whose reduction wants that layout), so q, k, v
+    are used as strided views with no copy. Returns (G, L, U, D), contiguous."""
+    G, L, U, D = q.shape
+    d = D // heads
+    logits = (q.view(G, L, 1, U, heads, d) * k.view(G, 1, L, U, heads, d)).sum(-1)  # (G, Lq, Lk, U, h)
+    w = torch.softmax(logits, dim=2)
+    return (w.unsqueeze(-1) * v.view(G, 1, L, U, heads, d)).sum(2).view(G, L, U, D)
 
 
 def unit_row_tokens(units: torch.Tensor, rows: int) -> torch.Tensor:

@@ -264,6 +264,13 @@ def test_aggregation_inference_path_equals_the_training_path(attention, unit_siz
         fast = agg(units)
     assert fast.shape == plain.shape
     assert torch.allclose(fast, plain.detach(), atol=1e-5)
+    # The folded constants (position-embedding biases, the reduced output bias) are cached:
+    # in-place parameter updates must reach the next inference call.
+    with torch.no_grad():
+        for p in agg.parameters():
+            p.mul_(-0.7)
+        fast = agg(units)
+    assert torch.allclose(fast, agg(units).detach(), atol=1e-5)
 
 
 def test_anchor_x_power_packs_the_rows_near_the_ego():
