@@ -169,9 +169,10 @@ def units_from_ring_order(seq: torch.Tensor) -> torch.Tensor:
     return torch.stack([seq[:, :, :, :Kh].flip(3), seq[:, :, :, Kh:]], dim=3)
 
 
-# Up to this many keys, attention is computed by broadcasting instead of batched matrix products:
-# for the aggregation windows (3 columns) and the spatial flow's row pairs the many tiny batched
-# products cost more than the arithmetic, while for longer sequences (the decoder's 49 queries,
+# Up to this many keys, attention is computed by broadcasting instead of batched matrix products
+# (`attention`, `_window_attention`): for the aggregation windows (3 columns) and the spatial
+# flow's row pairs the many tiny batched products cost more than the arithmetic, while for
+# longer sequences (the decoder's 49 queries,
 # the temporal flow's 48 units) the matrix products win (`egoflow bench` measures the model).
 BROADCAST_MAX_KEYS = 8
 
@@ -307,7 +308,8 @@ class LocalAggregation(nn.Module):
 
     def _forward_inference(self, units: torch.Tensor) -> torch.Tensor:
         """`forward` without grad: the same formula up to float rounding, in fewer and smaller
-        calls (at this size each call's fixed cost, not its arithmetic, is the price).
+        calls (at the shipped model's size, 3-column windows, each call's fixed cost more than
+        its arithmetic is the price).
 
         * Every unit's window is gathered channels-last in one index_select, window position
           major: (B h, n P, U, C), so that the reduction over the window is one batched matrix
@@ -352,18 +354,15 @@ class LocalAggregation(nn.Module):
 
         def build():
             C = self.pos.shape[1]
-            scale = torch.ones(3 * C)
-            scale[:C] = (C // a.heads) ** -0.5
-            w_qkv = torch.cat([a.q.weight, a.k.weight, a.v.weight])
-            b_qkv = torch.cat([a.q.bias, a.k.bias, a.v.bias])
-            qk = slice(0, 2 * C)
-            b_window = b_qkv.expand(self.pos.shape[0], -1).clone()
-            b_window[:, qk] += F.linear(self.pos, w_qkv[qk])
+            scale = (C // a.heads) ** -0.5  # a Python float: the parameters' dtype is kept
+            w_qkv = torch.cat([a.q.weight * scale, a.k.weight, a.v.weight])
+            b_window = torch.cat([(a.q.bias + F.linear(self.pos, a.q.weight)) * scale,
+                                  a.k.bias + F.linear(self.pos, a.k.weight), a.v.bias.expand(self.pos.shape[0], -1)], dim=-1)
             b_reduced = self.reduce.weight.sum(1, keepdim=True) * a.out.bias + self.reduce.bias[:, None]
-            return ((w_qkv * scale[:, None]).contiguous(), (b_window * scale)[:, None], a.out.weight.t().contiguous(),
-                    b_reduced[:, None])
+            return w_qkv, b_window[:, None], a.out.weight.t().contiguous(), b_reduced[:, None]
 
-        return cached_on_parameters(self, "window_attention", params, build)
+        # The head count is in the key: the folded scale depends on it and it is no parameter.
+        return cached_on_parameters(self, ("window_attention", a.heads), params, build)
 
     def _window_index(self, Kh: int, P: int) -> torch.Tensor:
         """(n P U,) long, window position major: entry (j, u) is the halves-order column
@@ -385,14 +384,19 @@ class LocalAggregation(nn.Module):
 
 def _window_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> torch.Tensor:
     """Attention over dim 1 of (G, L, U, D) tensors, separately for every (g, u), q already
-    scaled by 1/sqrt(d): the broadcast path of `attention` in the window-position-major layout
-    of `LocalAggregation._forward_inference` (whose reduction wants that layout), so q, k, v
-    are used as strided views with no copy. Returns (G, L, U, D), contiguous."""
+    scaled by 1/sqrt(d): `attention` in the window-position-major layout of
+    `LocalAggregation._forward_inference` (whose reduction wants that layout). Up to
+    BROADCAST_MAX_KEYS keys by broadcasting, q, k, v used as strided views with no copy; longer
+    windows by matrix products, as `attention` does. Returns (G, L, U, D), contiguous."""
     G, L, U, D = q.shape
     d = D // heads
-    logits = (q.view(G, L, 1, U, heads, d) * k.view(G, 1, L, U, heads, d)).sum(-1)  # (G, Lq, Lk, U, h)
-    w = torch.softmax(logits, dim=2)
-    return (w.unsqueeze(-1) * v.view(G, 1, L, U, heads, d)).sum(2).view(G, L, U, D)
+    if L <= BROADCAST_MAX_KEYS:
+        logits = (q.view(G, L, 1, U, heads, d) * k.view(G, 1, L, U, heads, d)).sum(-1)  # (G, Lq, Lk, U, h)
+        w = torch.softmax(logits, dim=2)
+        return (w.unsqueeze(-1) * v.view(G, 1, L, U, heads, d)).sum(2).view(G, L, U, D)
+    qh, kh, vh = (x.view(G, L, U, heads, d).permute(0, 2, 3, 1, 4) for x in (q, k, v))  # (G, U, h, L, d)
+    w = torch.softmax(qh @ kh.transpose(-1, -2), dim=-1)
+    return (w @ vh).permute(0, 3, 1, 2, 4).reshape(G, L, U, D)
 
 
 def unit_row_tokens(units: torch.Tensor, rows: int) -> torch.Tensor:

@@ -273,6 +273,24 @@ def test_aggregation_inference_path_equals_the_training_path(attention, unit_siz
     assert torch.allclose(fast, agg(units).detach(), atol=1e-5)
 
 
+def test_aggregation_inference_path_keeps_the_parameters_dtype():
+    # The folded logit scale must not drag a float64 model down to float32 (2 heads of 8
+    # channels: 1/sqrt(8) is inexact in float32) nor turn a bfloat16 one into a dtype clash.
+    torch.manual_seed(0)
+    agg = LocalAggregation(dim=16, unit_size=1, agg_range=3, attention=True, num_heads=2).double()
+    with torch.no_grad():
+        for p in agg.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    units = torch.randn(1, 16, 2, 2, 4, 1, dtype=torch.float64)
+    plain = agg(units)
+    with torch.no_grad():
+        fast = agg(units)
+    assert fast.dtype == torch.float64 and torch.allclose(fast, plain.detach(), atol=1e-12, rtol=0)
+    with torch.no_grad():
+        low = agg.bfloat16()(units.bfloat16())
+    assert low.dtype == torch.bfloat16 and torch.isfinite(low).all()
+
+
 def test_anchor_x_power_packs_the_rows_near_the_ego():
     cfg = PerceptionConfig()
     even = FlowADModel(cfg).init_boxes.detach()[:49, 0].reshape(7, 7)[:, 0]
