@@ -116,6 +116,25 @@ def interleaved_latencies(models: dict[str, FlowADModel], frames: list[tuple], w
     return times
 
 
+def paired_ratio_interval(flow_ms: list[float], baseline_ms: list[float], *, seed: int = 0, block: int = 10,
+                          resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
+    """Percentile interval (level) of the median per-frame ratio flow / baseline, by a moving-block
+    bootstrap over frames (blocks of `block` consecutive frames, seeded). Why blocks: load on a
+    shared machine comes in bursts that span several frames, so single frames are not independent
+    draws and resampling them one by one would make the interval too narrow."""
+    if len(flow_ms) != len(baseline_ms) or not flow_ms:
+        raise ValueError(f"need equally many flow and baseline times (>= 1), got {len(flow_ms)} and {len(baseline_ms)}")
+    r = np.asarray(flow_ms, float) / np.asarray(baseline_ms, float)
+    n = r.size
+    b = max(1, min(block, n))
+    rng = np.random.default_rng(seed)
+    starts = rng.integers(0, n - b + 1, size=(resamples, -(-n // b)))
+    idx = (starts[..., None] + np.arange(b)).reshape(resamples, -1)[:, :n]
+    medians = np.median(r[idx], axis=1)
+    tail = 100 * (1 - level) / 2
+    return float(np.percentile(medians, tail)), float(np.percentile(medians, 100 - tail))
+
+
 def run_perception_bench(n: int = 50, *, warmup: int = 10, threads: int = 1, seed: int = 0,
                          config: PerceptionConfig | None = None, weights: str = "shipped",
                          images: str = "rendered") -> dict[str, float | str]:
@@ -128,7 +147,8 @@ def run_perception_bench(n: int = 50, *, warmup: int = 10, threads: int = 1, see
     load on a shared machine hits both alike: timing one model's frames in a block and then the
     other's let bursts swing the ratio by 0.1 and more (measured). ratio = median(flow) /
     median(baseline); paired_ratio_median is the median over frames of each frame's own
-    flow / baseline ratio."""
+    flow / baseline ratio, paired_ratio_ci95 its 95 % moving-block bootstrap interval
+    (`paired_ratio_interval`): how far the run's own frame-to-frame noise moves it."""
     if weights not in ("shipped", "random"):
         raise ValueError(f"weights must be 'shipped' or 'random', got {weights!r}")
     if n < 1 or warmup < 0:
@@ -155,6 +175,7 @@ def run_perception_bench(n: int = 50, *, warmup: int = 10, threads: int = 1, see
             "baseline_p95_ms": round(float(np.percentile(tb, 95)), 3),
             "ratio": round(fm / bm, 3),
             "paired_ratio_median": round(statistics.median(f / b for f, b in zip(tf, tb)), 3),
+            "paired_ratio_ci95": [round(x, 3) for x in paired_ratio_interval(tf, tb, seed=seed)],
             "frames": len(tf),
             "threads": threads,
             "weights": weights,

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
-from benchmarks.perception_bench import bench_inputs, interleaved_latencies, run_perception_bench
+from benchmarks.perception_bench import bench_inputs, interleaved_latencies, paired_ratio_interval, run_perception_bench
 from perception.config import PerceptionConfig
 from perception.model import FlowADModel
 
-KEYS = {"flow_median_ms", "baseline_median_ms", "ratio", "paired_ratio_median", "frames", "weights", "images"}
+KEYS = {"flow_median_ms", "baseline_median_ms", "ratio", "paired_ratio_median", "paired_ratio_ci95", "frames", "weights",
+        "images"}
 
 
 def _small_config() -> PerceptionConfig:
@@ -60,3 +62,25 @@ def test_bench_rejects_bad_arguments():
     tiny = tiny.replace(model=dataclasses.replace(tiny.model, image_height=32))
     with pytest.raises(ValueError, match="default rig"):
         bench_inputs(tiny, 1, seed=0)
+
+
+def test_paired_ratio_interval_brackets_the_median_and_widens_with_noise():
+    base = [20.0] * 60
+    assert paired_ratio_interval([24.0] * 60, base) == pytest.approx((1.2, 1.2))  # no noise: a point
+    rng = np.random.default_rng(1)
+    noisy = list(24.0 * (1 + 0.05 * rng.standard_normal(60)))
+    lo, hi = paired_ratio_interval(noisy, base, seed=0)
+    med = float(np.median(np.asarray(noisy) / 20.0))
+    assert lo < med < hi and hi - lo > 0.005
+    assert paired_ratio_interval(noisy, base, seed=0) == (lo, hi)  # seeded: the same numbers
+    # Load that lasts several frames (AR(1) noise, 0.9 from frame to frame): blocks keep its
+    # runs together, so the interval is wider than resampling single frames makes it
+    # (on this series: 0.029 against 0.010).
+    e = np.zeros(200)
+    for i in range(1, 200):
+        e[i] = 0.9 * e[i - 1] + 0.02 * rng.standard_normal()
+    slow = list(24.0 * (1 + e))
+    width = {b: np.ptp(paired_ratio_interval(slow, [20.0] * 200, block=b)) for b in (1, 10)}
+    assert width[10] > 1.5 * width[1]
+    with pytest.raises(ValueError, match="equally many"):
+        paired_ratio_interval([1.0, 2.0], [1.0])
