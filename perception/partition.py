@@ -172,8 +172,8 @@ def units_from_ring_order(seq: torch.Tensor) -> torch.Tensor:
 # Up to this many keys, attention is computed by broadcasting instead of batched matrix products
 # (`attention`, `_window_attention`): for the aggregation windows (3 columns) and the spatial
 # flow's row pairs the many tiny batched products cost more than the arithmetic, while for
-# longer sequences (the decoder's 49 queries,
-# the temporal flow's 48 units) the matrix products win (`egoflow bench` measures the model).
+# longer sequences (the decoder's 49 queries, the temporal flow's 48 units) the matrix products
+# win (`egoflow bench` measures the model).
 BROADCAST_MAX_KEYS = 8
 
 

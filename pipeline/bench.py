@@ -199,9 +199,9 @@ def run_bench(out: Path, quick: bool = False) -> dict:
     from benchmarks.perception_bench import run_perception_bench
 
     perc = run_perception_bench(20 if quick else 200)
-    result["perception"] = {k: perc[k] for k in ("flow_median_ms", "baseline_median_ms", "ratio", "paired_ratio_median", "paired_ratio_ci95", "frames",
-                                                    "weights", "images")
-                            if k in perc} | {k: v for k, v in perc.items() if k.endswith("p95_ms")}
+    kept = ("flow_median_ms", "baseline_median_ms", "ratio", "paired_ratio_median", "paired_ratio_ci95", "frames", "weights",
+            "images")
+    result["perception"] = {k: perc[k] for k in kept if k in perc} | {k: v for k, v in perc.items() if k.endswith("p95_ms")}
     result["mpc"] = bench_mpc(quick=quick)
     from pipeline.evaluate import best_available_stack
 
