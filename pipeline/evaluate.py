@@ -19,6 +19,7 @@ from tqdm import tqdm
 from pipeline.config import ConfigError, apply_overrides, from_dict, located_error, read_toml, to_dict
 from pipeline.results import (
     EpisodeLog,
+    code_version,
     describe_differences,
     episode_key,
     episode_summary,
@@ -167,6 +168,7 @@ def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: i
     # The thread count the perception really ran with (`perception.threads` = 0 resolves per
     # machine and --workers); None for a stack without a network.
     summary["torch_threads"] = sys.modules["torch"].get_num_threads() if getattr(agent, "perception", None) is not None else None
+    summary["egoflow_code"] = code_version()  # the commit that ran this episode (a resumed run may mix several)
     return summary, episode_trace(record)
 
 

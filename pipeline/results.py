@@ -3,6 +3,7 @@ summary.json. See DESIGN.md for the contract."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -253,6 +254,9 @@ def load_trace(out_dir: Path, episode: dict) -> dict[str, np.ndarray] | None:
 
 
 def package_versions() -> dict[str, str]:
+    """Versions of Python, egoflow and the packages behind a result, and `egoflow_code`: the git
+    commit of the egoflow code that ran (`code_version`), since the package version alone does
+    not change from commit to commit."""
     names = ["egoflow", "highway-env", "gymnasium", "numpy", "scipy", "torch", "casadi", "osqp", "ruckig", "filterpy"]
     out = {"python": platform.python_version()}
     for name in names:
@@ -260,7 +264,41 @@ def package_versions() -> dict[str, str]:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             out[name] = "not installed"
+    out["egoflow_code"] = code_version()
     return out
+
+
+def code_version(root: Path | None = None) -> str:
+    """The git commit of the checkout holding the imported egoflow code (the folder above
+    `pipeline/`, or `root`), with "+modified" when tracked files differ from it; "unknown"
+    outside a git checkout or without git. Read where the code was imported from, not the
+    working directory, so a run from another worktree names the code that ran; for that code
+    it is read once per process (edits after the import do not change what runs)."""
+    if root is None:
+        return _imported_code_version()
+    return _git_version(Path(root))
+
+
+@functools.lru_cache(maxsize=1)
+def _imported_code_version() -> str:
+    return _git_version(Path(__file__).resolve().parent.parent)
+
+
+def _git_version(root: Path) -> str:
+    import subprocess
+
+    try:
+        run = lambda *args: subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        head = run("rev-parse", "--show-toplevel", "HEAD")
+        if head.returncode != 0:
+            return "unknown"
+        top, commit = head.stdout.split()
+        if Path(top).resolve() != root.resolve():
+            return "unknown"  # root is inside some other repository, not an egoflow checkout
+        dirty = run("status", "--porcelain", "--untracked-files=no")
+        return commit + ("+modified" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return "unknown"
 
 
 def trace_latency(located_episodes) -> dict:
@@ -276,6 +314,13 @@ def trace_latency(located_episodes) -> dict:
             if arr is not None:
                 samples[stage].extend(float(v) for v in arr if np.isfinite(v))
     return {stage: _stage_stats(v) for stage, v in samples.items()}
+
+
+def code_versions_of(episodes: list[dict]) -> list[str]:
+    """The egoflow code versions (`code_version`) that wrote the episodes (episodes.jsonl's
+    "egoflow_code", written by `egoflow evaluate` since stop 41), sorted: more than one means a
+    resumed run mixed the episodes of several commits."""
+    return sorted({e["egoflow_code"] for e in episodes if e.get("egoflow_code") is not None})
 
 
 def torch_threads_of(episodes: list[dict]) -> list[int]:
@@ -309,6 +354,7 @@ def summarize(out_dir: Path, episodes: list[dict], stack: str, scenarios: list[s
         "metrics": aggregate(episodes, dt_s),
         "latency_ms": trace_latency((out_dir, e) for e in episodes),
         "torch_threads": torch_threads_of(episodes),
+        "code_versions": code_versions_of(episodes),
         "per_scenario": per_scenario,
         "never_complied_commands": never,
         "config": config,

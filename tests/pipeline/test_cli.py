@@ -64,6 +64,10 @@ def test_contract_determinism_and_resume(tmp_path):
     for stage in ("perception", "tracker", "planner", "smoothing", "total"):
         assert set(sa["latency_ms"][stage]) == {"median", "p95"}
     assert sa["metrics"] == sb["metrics"], "same seeds must give identical metrics (also in parallel)"
+    # Every episode names the code that ran it (also in worker processes); the summary lists them.
+    codes = {e["egoflow_code"] for e in episodes}
+    assert len(codes) == 1 and sa["code_versions"] == sb["code_versions"] == sorted(codes)
+    assert sa["versions"]["egoflow_code"] == next(iter(codes))
     assert (a / "report.html").exists() and list(a.glob("*.gif"))
     # Resume: a rerun into the same folder adds nothing and keeps the same summary.
     before = (a / "episodes.jsonl").read_text()
