@@ -162,13 +162,14 @@ def check_resumable(out: Path, identity: dict) -> None:
 
 def _job(stack: str, scenario: str, seed: int, config: StackConfig, max_steps: int | None):
     """One episode (runs in a worker process)."""
+    code = code_version()  # before the stack loads anything (its first call fixes it for the process)
     agent = build_stack(stack, config)
     record = run_episode(get_scenario(scenario), agent, seed, sensor_fn=getattr(agent, "sensor_fn", None), max_steps=max_steps, stack_name=stack)
     summary = episode_summary(record)
     # The thread count the perception really ran with (`perception.threads` = 0 resolves per
     # machine and --workers); None for a stack without a network.
     summary["torch_threads"] = sys.modules["torch"].get_num_threads() if getattr(agent, "perception", None) is not None else None
-    summary["egoflow_code"] = code_version()  # the commit that ran this episode (a resumed run may mix several)
+    summary["egoflow_code"] = code  # the commit that ran this episode (a resumed run may mix several)
     return summary, episode_trace(record)
 
 
@@ -177,6 +178,7 @@ def _with_perception_threads(config: StackConfig, threads: int) -> StackConfig:
 
 
 def run_evaluate(req: EvaluateRequest, progress: bool = True) -> dict:
+    code_version()  # fixes this process's label (summary.json's versions) at the start of the run
     config = validate(req)
     req.out.mkdir(parents=True, exist_ok=True)
     write_json(req.out / RUN_FILE, run_identity(req, config))

@@ -270,10 +270,13 @@ def package_versions() -> dict[str, str]:
 
 def code_version(root: Path | None = None) -> str:
     """The git commit of the checkout holding the imported egoflow code (the folder above
-    `pipeline/`, or `root`), with "+modified" when tracked files differ from it; "unknown"
-    outside a git checkout or without git. Read where the code was imported from, not the
-    working directory, so a run from another worktree names the code that ran; for that code
-    it is read once per process (edits after the import do not change what runs)."""
+    `pipeline/`, or `root`), with "+modified" when tracked files differ from it ("+unknown" when
+    git cannot tell); "unknown" outside a git checkout or without git. Read where the code was
+    imported from, not the working directory, so a run from another worktree names the code
+    that ran. For the imported code it is read at the first call and kept for the process:
+    `egoflow evaluate` calls it before a run and before each episode builds its stack, so an
+    edit or a commit during a run does not relabel it (untracked files, e.g. results, do not
+    count)."""
     if root is None:
         return _imported_code_version()
     return _git_version(Path(root))
@@ -287,16 +290,21 @@ def _imported_code_version() -> str:
 def _git_version(root: Path) -> str:
     import subprocess
 
+    # GIT_DIR and friends (set inside git hooks) would point git at another repository.
+    env = {k: v for k, v in os.environ.items() if not k.startswith("GIT_")}
     try:
-        run = lambda *args: subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        run = lambda *args: subprocess.run(["git", "--no-optional-locks", "-C", str(root), *args], capture_output=True,
+                                           text=True, timeout=10, env=env)
         head = run("rev-parse", "--show-toplevel", "HEAD")
         if head.returncode != 0:
             return "unknown"
-        top, commit = head.stdout.split()
+        top, commit = head.stdout.splitlines()
         if Path(top).resolve() != root.resolve():
             return "unknown"  # root is inside some other repository, not an egoflow checkout
-        dirty = run("status", "--porcelain", "--untracked-files=no")
-        return commit + ("+modified" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+        status = run("status", "--porcelain", "--untracked-files=no")
+        if status.returncode != 0:
+            return commit + "+unknown"
+        return commit + ("+modified" if status.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError, ValueError):
         return "unknown"
 
@@ -318,9 +326,10 @@ def trace_latency(located_episodes) -> dict:
 
 def code_versions_of(episodes: list[dict]) -> list[str]:
     """The egoflow code versions (`code_version`) that wrote the episodes (episodes.jsonl's
-    "egoflow_code", written by `egoflow evaluate` since stop 41), sorted: more than one means a
-    resumed run mixed the episodes of several commits."""
-    return sorted({e["egoflow_code"] for e in episodes if e.get("egoflow_code") is not None})
+    "egoflow_code", written by `egoflow evaluate` since stop 41), sorted, and "unrecorded" when
+    some episodes predate the key: more than one entry means a resumed run mixed the episodes
+    of several commits."""
+    return sorted({e.get("egoflow_code") or "unrecorded" for e in episodes})
 
 
 def torch_threads_of(episodes: list[dict]) -> list[int]:
