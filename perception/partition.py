@@ -169,31 +169,36 @@ def units_from_ring_order(seq: torch.Tensor) -> torch.Tensor:
     return torch.stack([seq[:, :, :, :Kh].flip(3), seq[:, :, :, Kh:]], dim=3)
 
 
-# Up to this many keys, attention is computed by broadcasting instead of batched matrix products
-# (`attention`, `_window_attention`): for the aggregation windows (3 columns) and the spatial
-# flow's row pairs the many tiny batched products cost more than the arithmetic, while for
-# longer sequences (the decoder's 49 queries, the temporal flow's 48 units) the matrix products
-# win (`egoflow bench` measures the model).
+# Up to this many keys, `attention` is computed by broadcasting instead of batched matrix
+# products: for the aggregation windows (3 columns) and the spatial flow's row pairs the many
+# tiny batched products cost more than the arithmetic, while for longer sequences (the
+# decoder's 49 queries, the temporal flow's 48 units) the matrix products win (`egoflow bench`
+# measures the model).
 BROADCAST_MAX_KEYS = 8
 
 
-def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> torch.Tensor:
-    """Plain multi-head scaled dot-product attention on (S, Lq, D), (S, Lk, D) -> (S, Lq, D).
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int, *, q_scaled: bool = False) -> torch.Tensor:
+    """Plain multi-head scaled dot-product attention over dim 1: (S, Lq, *M, D), (S, Lk, *M, D) ->
+    (S, Lq, *M, D), separately for every index of the middle dims M (none for the usual
+    (S, L, D); `LocalAggregation`'s window-position-major layout has one). q_scaled: q already
+    carries the 1/sqrt(d) logit scale (folded into a cached projection).
 
     Hand-written because the fused CPU kernels carry a fixed overhead that dominates for the
-    many tiny sequences here (3-24 tokens)."""
-    S, Lq, D = q.shape
+    many tiny sequences here (3-24 tokens). Up to BROADCAST_MAX_KEYS keys by broadcasting (q,
+    k, v may be strided views, e.g. splits of one projection: no copy), else by matrix products."""
+    S, Lq, *mid, D = q.shape
     d = D // heads
     Lk = k.shape[1]
     if Lk <= BROADCAST_MAX_KEYS:
-        logits = (q.reshape(S, Lq, 1, heads, d) * k.reshape(S, 1, Lk, heads, d)).sum(-1) * (d ** -0.5)  # (S, Lq, Lk, h)
-        w = torch.softmax(logits, dim=2)
-        return (w.unsqueeze(-1) * v.reshape(S, 1, Lk, heads, d)).sum(2).reshape(S, Lq, D)
-    qh = q.reshape(S, Lq, heads, d).transpose(1, 2)
-    kh = k.reshape(S, -1, heads, d).transpose(1, 2)
-    vh = v.reshape(S, -1, heads, d).transpose(1, 2)
-    w = torch.softmax(qh @ kh.transpose(-1, -2) * (d ** -0.5), dim=-1)
-    return (w @ vh).transpose(1, 2).reshape(S, Lq, D)
+        logits = (q.reshape(S, Lq, 1, *mid, heads, d) * k.reshape(S, 1, Lk, *mid, heads, d)).sum(-1)  # (S, Lq, Lk, *M, h)
+        w = torch.softmax(logits if q_scaled else logits * (d ** -0.5), dim=2)
+        return (w.unsqueeze(-1) * v.reshape(S, 1, Lk, *mid, heads, d)).sum(2).reshape(S, Lq, *mid, D)
+    m = len(mid)
+    to_heads = (0, *range(2, 3 + m), 1, 3 + m)  # (S, L, *M, h, d) -> (S, *M, h, L, d)
+    qh, kh, vh = (x.reshape(S, x.shape[1], *mid, heads, d).permute(to_heads) for x in (q, k, v))
+    logits = qh @ kh.transpose(-1, -2)
+    w = torch.softmax(logits if q_scaled else logits * (d ** -0.5), dim=-1)
+    return (w @ vh).permute(tuple(to_heads.index(i) for i in range(m + 4))).reshape(S, Lq, *mid, D)
 
 
 # Bumped whenever any module registers a parameter (also when one replaces another, e.g.
@@ -335,7 +340,7 @@ class LocalAggregation(nn.Module):
         if self.attention:
             w_qkv, b_window, w_out_t, b_reduced = self._fused_attention()
             z = F.linear(self.norm(cols), w_qkv).index_select(1, window).view(G, nP, U, 3 * C).add_(b_window)
-            a = _window_attention(*z.split(C, dim=-1), self.attn.heads)  # (B h, n P, U, C)
+            a = attention(*z.split(C, dim=-1), self.attn.heads, q_scaled=True)  # (B h, n P, U, C)
             ra = torch.bmm(R, a.view(G, nP, U * C)).view(-1, C)  # R a
             y = torch.addmm(y.view(G, P, U, C).add_(b_reduced).view(-1, C), ra, w_out_t)
         else:
@@ -380,23 +385,6 @@ class LocalAggregation(nn.Module):
             # in halves order.
             cache[key] = window[halves_of_ring].t().reshape(-1)
         return cache[key]
-
-
-def _window_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int) -> torch.Tensor:
-    """Attention over dim 1 of (G, L, U, D) tensors, separately for every (g, u), q already
-    scaled by 1/sqrt(d): `attention` in the window-position-major layout of
-    `LocalAggregation._forward_inference` (whose reduction wants that layout). Up to
-    BROADCAST_MAX_KEYS keys by broadcasting, q, k, v used as strided views with no copy; longer
-    windows by matrix products, as `attention` does. Returns (G, L, U, D), contiguous."""
-    G, L, U, D = q.shape
-    d = D // heads
-    if L <= BROADCAST_MAX_KEYS:
-        logits = (q.view(G, L, 1, U, heads, d) * k.view(G, 1, L, U, heads, d)).sum(-1)  # (G, Lq, Lk, U, h)
-        w = torch.softmax(logits, dim=2)
-        return (w.unsqueeze(-1) * v.view(G, 1, L, U, heads, d)).sum(2).view(G, L, U, D)
-    qh, kh, vh = (x.view(G, L, U, heads, d).permute(0, 2, 3, 1, 4) for x in (q, k, v))  # (G, U, h, L, d)
-    w = torch.softmax(qh @ kh.transpose(-1, -2), dim=-1)
-    return (w @ vh).permute(0, 3, 1, 2, 4).reshape(G, L, U, D)
 
 
 def unit_row_tokens(units: torch.Tensor, rows: int) -> torch.Tensor:

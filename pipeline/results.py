@@ -8,6 +8,7 @@ import json
 import math
 import os
 import platform
+import subprocess
 import tempfile
 from importlib import metadata
 from pathlib import Path
@@ -288,8 +289,6 @@ def _imported_code_version() -> str:
 
 
 def _git_version(root: Path) -> str:
-    import subprocess
-
     # GIT_DIR and friends (set inside git hooks) would point git at another repository.
     env = {k: v for k, v in os.environ.items() if not k.startswith("GIT_")}
     try:

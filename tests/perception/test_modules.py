@@ -331,6 +331,18 @@ def test_broadcast_attention_equals_the_matrix_product_path(monkeypatch):
     assert torch.allclose(fast, part.attention(q, k, v, 4), atol=1e-6)
 
 
+@pytest.mark.parametrize("keys", [3, 12])  # the broadcast and the matrix-product path
+def test_attention_with_middle_dims_equals_attention_per_slice(keys):
+    import perception.partition as part
+
+    torch.manual_seed(0)
+    q, k, v = torch.randn(2, keys, 5, 16), torch.randn(2, keys, 5, 16), torch.randn(2, keys, 5, 16)
+    both = part.attention(q, k, v, 4)  # (S, L, M, D): over dim 1 for every middle index
+    for j in range(5):
+        assert torch.allclose(both[:, :, j], part.attention(q[:, :, j], k[:, :, j], v[:, :, j], 4), atol=1e-6)
+    assert torch.allclose(part.attention(q * 0.5, k, v, 4, q_scaled=True), both, atol=1e-6)  # 1/sqrt(4)
+
+
 def test_inference_fast_paths_equal_the_training_paths(small_config, batch_factory):
     # With grad off the model takes its inference paths (cached GRU hidden half, folded
     # enhancement keys/values, memoised single-frame geometry, the spatial and temporal flow in
