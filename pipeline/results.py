@@ -38,6 +38,8 @@ RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "se
                                "mpc": {"hold_lane_change": False},
                                "perception": {"clear_ego_overlap": False, "near_range_m": 0.0, "near_score_threshold": 0.2,
                                               "near_zone": "ahead", "near_half_width_m": 2.0}}
+# The same for the stack config's top-level keys (those outside any section).
+RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS = {"steering": "pursuit"}
 
 
 # Stack config keys that say how a run is executed, not what it computes, by config section:
@@ -49,13 +51,14 @@ EXECUTION_ONLY_KEYS = {"perception": ("threads",)}
 
 def normalised_run_config(config: dict | None) -> dict | None:
     """A saved stack config (a run.json's or summary.json's "config") with the settings it
-    predates filled in as the values its run had (`RUN_DEFAULTS_OF_OLD_RECORDS`), so that a
-    folder written before a key existed compares equal to a new run of the same settings, and
-    without the keys that do not change what it computes (`EXECUTION_ONLY_KEYS`)."""
+    predates filled in as the values its run had (`RUN_DEFAULTS_OF_OLD_RECORDS`,
+    `RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS`), so that a folder written before a key existed
+    compares equal to a new run of the same settings, and without the keys that do not change
+    what it computes (`EXECUTION_ONLY_KEYS`)."""
     if not isinstance(config, dict):
         return config
     out = {}
-    for section, value in config.items():
+    for section, value in {**RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS, **config}.items():
         if isinstance(value, dict):
             value = {**RUN_DEFAULTS_OF_OLD_RECORDS.get(section, {}), **value}
             for key in EXECUTION_ONLY_KEYS.get(section, ()):

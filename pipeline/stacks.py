@@ -214,6 +214,7 @@ class LearnedStackConfig:
 
 
 SMOOTHING_STARTS = ("command", "profile")  # see StackConfig.smoothing_start
+STEERING_SOURCES = ("plan", "pursuit")  # see StackConfig.steering
 
 
 @dataclass(frozen=True)
@@ -231,11 +232,24 @@ class StackConfig:
     default stays "command": on the fresh seeds 70-89 "profile" answered sooner (FCP-diamond
     q1, paired by episode: -1.25 frames for `full`, -0.34 for `mpc-gt`) but crashed more
     (`full` 17 of 160 against 12, `mpc-gt` 7 against 5) and was less often comfortable
-    (README, "Measured results")."""
+    (README, "Measured results").
+
+    steering: what the MPC stacks (mpc-gt, full, hybrid) command as the steering angle.
+    "plan": the plan's own first steering (the MPC's model is the simulator's kinematics at the
+    same dt, and its plans move the steering at most mpc.limits.steer_rate_max_radps), capped by
+    the controller's lateral-acceleration limit. "pursuit": pure pursuit on the planned path
+    (`planner.control.TrajectoryController`). Why "plan": at low speed pure pursuit asked for
+    much more steering than the plan (-0.55 rad against the plan's -0.41 at 6 m/s, jumps of up
+    to 0.46 rad a frame); the next plan had to start from that steering and heading and turned
+    further, and the ego ended across the road, standing (mpc-gt highway-dense 436, exit 401,
+    highway-dense 374: all three finish the lane change with "plan"; README, "Measured
+    results", stop 42). `idm` always steers by its plan, `learned` always by pure pursuit (its
+    steering is a finite-difference estimate from waypoints, not a planned input)."""
 
     planner_costs: str = "comfortable"
     smoothing: bool = True
     smoothing_start: str = "command"
+    steering: str = "plan"
     run: RunConfig = field(default_factory=RunConfig)
     idm: IdmConfig = field(default_factory=IdmConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
@@ -249,6 +263,8 @@ class StackConfig:
     def __post_init__(self) -> None:
         if self.smoothing_start not in SMOOTHING_STARTS:
             raise ValueError(f"smoothing_start must be one of {', '.join(SMOOTHING_STARTS)}, got {self.smoothing_start!r}")
+        if self.steering not in STEERING_SOURCES:
+            raise ValueError(f"steering must be one of {', '.join(STEERING_SOURCES)}, got {self.steering!r}")
 
 
 def planned_path(traj: Trajectory) -> PlannedPath:
@@ -318,8 +334,9 @@ class PlannerAgent:
         # Smoothed plans start at the current acceleration: track them by interval (see control()).
         accel, steer = self.controller.control(pin.ego, traj, interval_feedforward=self.smoother is not None)
         if self.steer_from_plan and np.isfinite(traj.steering[0]):
-            # The planner's rollout already tracks its lane path with the exact vehicle model:
-            # its first steering is the command (pure pursuit on the plan would cut corners).
+            # The plan's rollout already follows its path with the simulator's own kinematics:
+            # its first steering is the command. Pure pursuit on the plan would cut corners, and
+            # at low speed it steered far harder than the plan (StackConfig.steering).
             steer = self.controller.limit_steering(float(traj.steering[0]), pin.ego.speed, pin.ego.steering, traj.dt_s)
         self._last_control = (accel, steer)
         # With smoothing_start "profile", a smoothed profile goes on from its own acceleration at
@@ -418,7 +435,8 @@ def build_full_stack(config: StackConfig, name: str = "full"):
 
     perception = _perception(config, scene_features=False)
     smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
-    return FullStackAgent(name, perception, MpcPlanner(config.mpc, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
+    return FullStackAgent(name, perception, MpcPlanner(config.mpc, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother,
+                          steer_from_plan=config.steering == "plan")
 
 
 def build_learned_stack(config: StackConfig, name: str = "learned"):
@@ -438,7 +456,10 @@ def build_learned_stack(config: StackConfig, name: str = "learned"):
         from planner.mpc import MpcPlanner
 
         planner = HybridPlanner(planner, MpcPlanner(config.mpc, name=name), name=name)
-    return LearnedStackAgent(name, perception, planner, config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
+    # The hybrid's plans are the MPC's; the learned planner's steering is a finite-difference
+    # estimate from its waypoints, not a planned input (StackConfig.steering).
+    return LearnedStackAgent(name, perception, planner, config, config.tracker, FeedbackConfig(config.perception.feedback), smoother,
+                             steer_from_plan=name == "hybrid" and config.steering == "plan")
 
 
 def full_stack_available(config: StackConfig) -> bool:
@@ -458,7 +479,8 @@ def build_stack(name: str, config: StackConfig):
         from planner.mpc import MpcPlanner
 
         smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
-        return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother)
+        return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother,
+                            steer_from_plan=config.steering == "plan")
     if name == "full":
         return build_full_stack(config)
     if name in ("learned", "hybrid"):

@@ -107,8 +107,11 @@ def _old_folder(out, *keys: str) -> tuple[list[str], dict]:
     assert main(args) == 0
     run = json.loads((out / "run.json").read_text())
     for key in keys:
-        section, name = key.split(".")
-        del run["config"][section][name]
+        if "." in key:
+            section, name = key.split(".")
+            del run["config"][section][name]
+        else:
+            del run["config"][key]
     (out / "run.json").write_text(json.dumps(run))
     return args, run
 
@@ -146,6 +149,21 @@ def test_folder_written_before_a_switch_ran_without_it(tmp_path, capsys, key):
     (out / "run.json").write_text(json.dumps(run))
     kept = (out / "episodes.jsonl").read_text()
     assert main(args + ["--set", f"{key}=false"]) == 0
+    assert (out / "episodes.jsonl").read_text() == kept
+
+
+def test_folder_written_before_the_steering_switch_steered_by_pure_pursuit(tmp_path, capsys):
+    """`steering` (stop 42) defaults to "plan"; a folder written before it existed steered by
+    pure pursuit: today's default is refused naming the key, `--set steering=pursuit` resumes."""
+    out = tmp_path / "a"
+    args, run = _old_folder(out, "steering")
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "steering ('pursuit' -> 'plan')" in err, err
+    (out / "run.json").write_text(json.dumps(run))
+    kept = (out / "episodes.jsonl").read_text()
+    assert main(args + ["--set", "steering=pursuit"]) == 0
     assert (out / "episodes.jsonl").read_text() == kept
 
 

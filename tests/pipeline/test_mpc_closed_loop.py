@@ -69,3 +69,39 @@ def test_smoothed_braking_ramp_follows_smoothing_start(start, fraction):
 def test_unknown_smoothing_start_is_an_error_naming_the_key():
     with pytest.raises(ValueError, match="smoothing_start"):
         load_stack_config(None, ("smoothing_start=end",))
+
+
+def _heading_steering(steering: str, scenario: str, seed: int, steps: int):
+    cfg = load_stack_config(None, ("mpc.solver.compile_functions=false", f"steering={steering}"))
+    record = run_episode(get_scenario(scenario), build_stack("mpc-gt", cfg), seed=seed, max_steps=steps)
+    heading = np.array([(f.ego.heading + np.pi) % (2 * np.pi) - np.pi for f in record.frames])
+    steer = np.array([f.control.steering for f in record.frames])
+    return record, heading, steer, cfg
+
+
+@pytest.fixture(scope="module")
+def slow_lane_change():
+    """highway-dense seed 436: a change left issued at 6 m/s (frame 115), mid-way through a
+    change right, nothing near (found at stop 41: with pure pursuit the ego turned 1.31 rad off
+    the road and stood across the outermost lane until the time limit)."""
+    return {s: _heading_steering(s, "highway-dense", 436, 140) for s in ("plan", "pursuit")}
+
+
+def test_steering_from_the_plan_keeps_a_slow_lane_change_on_the_road(slow_lane_change):
+    _, heading, steer, cfg = slow_lane_change["plan"]
+    assert np.max(np.abs(heading)) < 0.5, np.max(np.abs(heading))
+    # The command moves as the plan's steering does: within the MPC's steering-rate limit
+    # (plus rounding), where pure pursuit jumped by up to 0.46 rad a frame here.
+    assert np.max(np.abs(np.diff(steer))) <= cfg.mpc.limits.steer_rate_max_radps * 0.1 + 1e-6
+
+
+def test_pure_pursuit_still_reproduces_the_spin(slow_lane_change):
+    """The other setting of the same switch on the same episode: the test above can fail."""
+    _, heading, steer, _ = slow_lane_change["pursuit"]
+    assert np.max(np.abs(heading)) > 1.0
+    assert np.max(np.abs(np.diff(steer))) > 0.2
+
+
+def test_unknown_steering_source_is_an_error_naming_the_key():
+    with pytest.raises(ValueError, match="steering must be one of plan, pursuit"):
+        load_stack_config(None, ("steering=wheel",))
