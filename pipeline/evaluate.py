@@ -142,8 +142,8 @@ def check_resumable(out: Path, identity: dict) -> None:
     """A rerun into a folder skips the episodes already there, so they must come from the same
     run: refuse a folder whose run.json names another stack, config or step cap. A run.json
     written before a config key existed counts as that key's old value, and keys that do not
-    change what a run computes (perception.threads) are not compared
-    (`pipeline.results.normalised_run_config`)."""
+    change what a run computes (perception.threads; `steering` for idm and learned) are not
+    compared (`pipeline.results.normalised_run_config`)."""
     path = out / RUN_FILE
     if not path.exists():
         return
@@ -153,8 +153,8 @@ def check_resumable(out: Path, identity: dict) -> None:
         raise ValueError(f"{path}: unreadable ({exc}); move the folder away to start over") from None
     if not isinstance(before, dict):
         raise ValueError(f"{path}: not a run record (expected a JSON object); move the folder away to start over")
-    before = {**before, "config": normalised_run_config(before.get("config"))}
-    identity = {**identity, "config": normalised_run_config(identity.get("config"))}
+    before = {**before, "config": normalised_run_config(before.get("config"), before.get("stack"))}
+    identity = {**identity, "config": normalised_run_config(identity.get("config"), identity.get("stack"))}
     if before != identity:
         shown = describe_differences(before, identity)
         raise ValueError(f"--out {out} holds episodes of another run: {shown}; use another --out, or the same settings to resume")

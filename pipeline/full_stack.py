@@ -344,7 +344,7 @@ class FullStackAgent(PlannerAgent):
     from perception + tracking instead of ground truth."""
 
     def __init__(self, name: str, perception, planner, config: StackConfig, tracker_config: TrackerConfig, feedback: FeedbackConfig, smoother=None,
-                 steer_from_plan: bool = False) -> None:
+                 steer_from_plan: bool | None = None) -> None:
         from sims.camera import CameraRig
         from sims.recorder import camera_sensor_fn
 

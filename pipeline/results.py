@@ -40,6 +40,9 @@ RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "se
                                               "near_zone": "ahead", "near_half_width_m": 2.0}}
 # The same for the stack config's top-level keys (those outside any section).
 RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS = {"steering": "pursuit"}
+# Top-level keys that change nothing for a stack, by stack: `idm` always steers by its plan and
+# `learned` always by pure pursuit, whatever `steering` says (pipeline.stacks.StackConfig).
+KEYS_WITHOUT_EFFECT = {"idm": ("steering",), "learned": ("steering",)}
 
 
 # Stack config keys that say how a run is executed, not what it computes, by config section:
@@ -49,16 +52,19 @@ RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS = {"steering": "pursuit"}
 EXECUTION_ONLY_KEYS = {"perception": ("threads",)}
 
 
-def normalised_run_config(config: dict | None) -> dict | None:
+def normalised_run_config(config: dict | None, stack: str | None = None) -> dict | None:
     """A saved stack config (a run.json's or summary.json's "config") with the settings it
     predates filled in as the values its run had (`RUN_DEFAULTS_OF_OLD_RECORDS`,
     `RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS`), so that a folder written before a key existed
     compares equal to a new run of the same settings, and without the keys that do not change
-    what it computes (`EXECUTION_ONLY_KEYS`)."""
+    what it computes (`EXECUTION_ONLY_KEYS`; for `stack`, also `KEYS_WITHOUT_EFFECT`)."""
     if not isinstance(config, dict):
         return config
     out = {}
-    for section, value in {**RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS, **config}.items():
+    config = {**RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS, **config}
+    for key in KEYS_WITHOUT_EFFECT.get(stack, ()):
+        config.pop(key, None)
+    for section, value in config.items():
         if isinstance(value, dict):
             value = {**RUN_DEFAULTS_OF_OLD_RECORDS.get(section, {}), **value}
             for key in EXECUTION_ONLY_KEYS.get(section, ()):

@@ -239,12 +239,13 @@ class StackConfig:
     same dt, and its plans move the steering at most mpc.limits.steer_rate_max_radps), capped by
     the controller's lateral-acceleration limit. "pursuit": pure pursuit on the planned path
     (`planner.control.TrajectoryController`). Why "plan": at low speed pure pursuit asked for
-    much more steering than the plan (-0.55 rad against the plan's -0.41 at 6 m/s, jumps of up
-    to 0.46 rad a frame); the next plan had to start from that steering and heading and turned
-    further, and the ego ended across the road, standing (mpc-gt highway-dense 436, exit 401,
-    highway-dense 374: all three finish the lane change with "plan"; README, "Measured
-    results", stop 42). `idm` always steers by its plan, `learned` always by pure pursuit (its
-    steering is a finite-difference estimate from waypoints, not a planned input)."""
+    much more steering than the plan (-0.55 rad against the plan's -0.41 at 6 m/s; jumps of up
+    to 0.46 rad a frame, the plan's at most 0.03); the next plan had to start from that
+    steering and heading and turned further, and the ego ended across the road, standing
+    (mpc-gt highway-dense 436, exit 401, highway-dense 374: all three finish the lane change with
+    "plan"). On fresh seeds 450-459 it was kept by a rule set before the runs (README,
+    "Measured results", stop 42). `idm` always steers by its plan, `learned` always by pure
+    pursuit (its steering is a finite-difference estimate from waypoints, not a planned input)."""
 
     planner_costs: str = "comfortable"
     smoothing: bool = True
@@ -281,7 +282,7 @@ class PlannerAgent:
         config: StackConfig,
         privileged: bool,
         smoother: TrajectorySmoother | None = None,
-        steer_from_plan: bool = False,
+        steer_from_plan: bool | None = None,
     ) -> None:
         self.name = name
         self.planner = planner
@@ -289,7 +290,8 @@ class PlannerAgent:
         self.privileged = privileged
         self.needs_sensors = False
         self.smoother = smoother
-        self.steer_from_plan = steer_from_plan
+        # None: as config.steering says (the MPC stacks); idm and learned pass their own.
+        self.steer_from_plan = config.steering == "plan" if steer_from_plan is None else steer_from_plan
         self.controller = TrajectoryController(config.controller)
         self._last_control = (0.0, 0.0)
         # [m/s^2] where the next frame's jerk-limited profile starts (StackConfig.smoothing_start).
@@ -435,8 +437,7 @@ def build_full_stack(config: StackConfig, name: str = "full"):
 
     perception = _perception(config, scene_features=False)
     smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
-    return FullStackAgent(name, perception, MpcPlanner(config.mpc, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother,
-                          steer_from_plan=config.steering == "plan")
+    return FullStackAgent(name, perception, MpcPlanner(config.mpc, name=name), config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
 
 
 def build_learned_stack(config: StackConfig, name: str = "learned"):
@@ -456,10 +457,10 @@ def build_learned_stack(config: StackConfig, name: str = "learned"):
         from planner.mpc import MpcPlanner
 
         planner = HybridPlanner(planner, MpcPlanner(config.mpc, name=name), name=name)
-    # The hybrid's plans are the MPC's; the learned planner's steering is a finite-difference
-    # estimate from its waypoints, not a planned input (StackConfig.steering).
+    # The hybrid's plans are the MPC's (config.steering decides); the learned planner's steering
+    # is a finite-difference estimate from its waypoints, not a planned input: pure pursuit.
     return LearnedStackAgent(name, perception, planner, config, config.tracker, FeedbackConfig(config.perception.feedback), smoother,
-                             steer_from_plan=name == "hybrid" and config.steering == "plan")
+                             steer_from_plan=None if name == "hybrid" else False)
 
 
 def full_stack_available(config: StackConfig) -> bool:
@@ -479,8 +480,7 @@ def build_stack(name: str, config: StackConfig):
         from planner.mpc import MpcPlanner
 
         smoother = TrajectorySmoother(config.smoother) if config.smoothing else None
-        return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother,
-                            steer_from_plan=config.steering == "plan")
+        return PlannerAgent("mpc-gt", MpcPlanner(config.mpc, name="mpc-gt"), config, privileged=True, smoother=smoother)
     if name == "full":
         return build_full_stack(config)
     if name in ("learned", "hybrid"):

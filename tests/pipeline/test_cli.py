@@ -99,10 +99,11 @@ def test_resume_into_another_runs_folder_names_the_difference(tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "holds episodes of another run: stack ('idm' -> 'mpc-gt')" in err[0], err
 
 
-def _old_folder(out, *keys: str) -> tuple[list[str], dict]:
-    """A short idm run into `out` whose run.json then loses the config keys ("section.key"), as
-    a folder written before they existed; its arguments and that run.json."""
-    args = ["evaluate", "--stack", "idm", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
+def _old_folder(out, *keys: str, stack: str = "idm") -> tuple[list[str], dict]:
+    """A short run of `stack` into `out` whose run.json then loses the config keys
+    ("section.key", or a top-level "key"), as a folder written before they existed; its
+    arguments and that run.json."""
+    args = ["evaluate", "--stack", stack, "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "5",
             "--no-progress", "--out", str(out)]
     assert main(args) == 0
     run = json.loads((out / "run.json").read_text())
@@ -153,16 +154,28 @@ def test_folder_written_before_a_switch_ran_without_it(tmp_path, capsys, key):
 
 
 def test_folder_written_before_the_steering_switch_steered_by_pure_pursuit(tmp_path, capsys):
-    """`steering` (stop 42) defaults to "plan"; a folder written before it existed steered by
-    pure pursuit: today's default is refused naming the key, `--set steering=pursuit` resumes."""
+    """`steering` (stop 42) defaults to "plan"; an MPC stack's folder written before it existed
+    steered by pure pursuit: today's default is refused naming the key, `--set steering=pursuit`
+    resumes."""
     out = tmp_path / "a"
-    args, run = _old_folder(out, "steering")
+    args, run = _old_folder(out, "steering", stack="mpc-gt")
     capsys.readouterr()
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "steering ('pursuit' -> 'plan')" in err, err
     (out / "run.json").write_text(json.dumps(run))
     kept = (out / "episodes.jsonl").read_text()
+    assert main(args + ["--set", "steering=pursuit"]) == 0
+    assert (out / "episodes.jsonl").read_text() == kept
+
+
+def test_an_idm_folder_from_before_the_steering_switch_resumes_under_any_setting(tmp_path):
+    """idm steers by its plan whatever `steering` says, so the key is not part of its runs'
+    identity: an old idm folder resumes under today's default and under "pursuit"."""
+    out = tmp_path / "a"
+    args, _ = _old_folder(out, "steering")
+    kept = (out / "episodes.jsonl").read_text()
+    assert main(args) == 0
     assert main(args + ["--set", "steering=pursuit"]) == 0
     assert (out / "episodes.jsonl").read_text() == kept
 

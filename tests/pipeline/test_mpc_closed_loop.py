@@ -88,10 +88,12 @@ def slow_lane_change():
 
 
 def test_steering_from_the_plan_keeps_a_slow_lane_change_on_the_road(slow_lane_change):
-    _, heading, steer, cfg = slow_lane_change["plan"]
+    record, heading, steer, cfg = slow_lane_change["plan"]
     assert np.max(np.abs(heading)) < 0.5, np.max(np.abs(heading))
+    assert not any(f.offroad or f.crashed for f in record.frames)
     # The command moves as the plan's steering does: within the MPC's steering-rate limit
-    # (plus rounding), where pure pursuit jumped by up to 0.46 rad a frame here.
+    # (plus rounding), where pure pursuit jumped by up to 0.46 rad a frame here. (A braking
+    # fallback would steer straight at once, as pure pursuit does on it; none occurs here.)
     assert np.max(np.abs(np.diff(steer))) <= cfg.mpc.limits.steer_rate_max_radps * 0.1 + 1e-6
 
 

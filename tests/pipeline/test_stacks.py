@@ -1,4 +1,6 @@
-"""The privileged stacks' switches (pipeline.stacks)."""
+"""The stacks' switches (pipeline.stacks)."""
+
+import pytest
 
 from pipeline.evaluate import load_stack_config
 from pipeline.stacks import build_stack
@@ -44,3 +46,13 @@ def test_perception_threads_auto_shares_the_cores_among_the_episodes_run_at_once
         perception_threads(0, concurrent_episodes=0)
     with pytest.raises((ConfigError, ValueError), match="perception.threads must be >= 0"):
         load_stack_config(None, ("perception.threads=-1",))
+
+
+@pytest.mark.parametrize("stack, steering, expected", [
+    ("idm", "pursuit", True), ("mpc-gt", "plan", True), ("mpc-gt", "pursuit", False),
+    ("full", "plan", True), ("full", "pursuit", False), ("hybrid", "plan", True), ("learned", "plan", False)])
+def test_which_stacks_steer_by_their_plan(stack, steering, expected):
+    """StackConfig.steering decides for the MPC stacks (mpc-gt, full, hybrid); idm always steers
+    by its plan, learned always by pure pursuit."""
+    agent = build_stack(stack, load_stack_config(None, (f"steering={steering}",)))
+    assert agent.steer_from_plan is expected
