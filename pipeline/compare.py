@@ -109,7 +109,7 @@ def load_result_group(parts) -> tuple[dict, list[dict], list[Path]]:
     if len(stacks) > 1:
         raise ResultsError(f"compare: {name} pools different stacks ({', '.join(sorted(stacks))})")
     # A folder written before a config key existed counts as that key's old value.
-    configs = [normalised_run_config(summary.get("config"), summary.get("stack")) for summary, _ in loaded]
+    configs = [normalised_run_config(summary.get("config"), tuple(stacks)) for summary, _ in loaded]
     for part, config in zip(parts[1:], configs[1:]):
         if config != configs[0]:
             shown = describe_differences(configs[0], config) if isinstance(config, dict) and isinstance(configs[0], dict) else "config missing"

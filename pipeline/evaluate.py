@@ -153,8 +153,9 @@ def check_resumable(out: Path, identity: dict) -> None:
         raise ValueError(f"{path}: unreadable ({exc}); move the folder away to start over") from None
     if not isinstance(before, dict):
         raise ValueError(f"{path}: not a run record (expected a JSON object); move the folder away to start over")
-    before = {**before, "config": normalised_run_config(before.get("config"), before.get("stack"))}
-    identity = {**identity, "config": normalised_run_config(identity.get("config"), identity.get("stack"))}
+    stacks = (before.get("stack"), identity.get("stack"))
+    before = {**before, "config": normalised_run_config(before.get("config"), stacks)}
+    identity = {**identity, "config": normalised_run_config(identity.get("config"), stacks)}
     if before != identity:
         shown = describe_differences(before, identity)
         raise ValueError(f"--out {out} holds episodes of another run: {shown}; use another --out, or the same settings to resume")

@@ -52,18 +52,21 @@ KEYS_WITHOUT_EFFECT = {"idm": ("steering",), "learned": ("steering",)}
 EXECUTION_ONLY_KEYS = {"perception": ("threads",)}
 
 
-def normalised_run_config(config: dict | None, stack: str | None = None) -> dict | None:
+def normalised_run_config(config: dict | None, stacks: tuple[str | None, ...] = ()) -> dict | None:
     """A saved stack config (a run.json's or summary.json's "config") with the settings it
     predates filled in as the values its run had (`RUN_DEFAULTS_OF_OLD_RECORDS`,
     `RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS`), so that a folder written before a key existed
     compares equal to a new run of the same settings, and without the keys that do not change
-    what it computes (`EXECUTION_ONLY_KEYS`; for `stack`, also `KEYS_WITHOUT_EFFECT`)."""
+    what it computes (`EXECUTION_ONLY_KEYS`; `KEYS_WITHOUT_EFFECT` for any of `stacks`: give
+    both sides of a comparison the same stacks, so a comparison of two stacks names the stack,
+    not a key only one of them has)."""
     if not isinstance(config, dict):
         return config
     out = {}
     config = {**RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS, **config}
-    for key in KEYS_WITHOUT_EFFECT.get(stack, ()):
-        config.pop(key, None)
+    for stack in stacks:
+        for key in KEYS_WITHOUT_EFFECT.get(stack, ()):
+            config.pop(key, None)
     for section, value in config.items():
         if isinstance(value, dict):
             value = {**RUN_DEFAULTS_OF_OLD_RECORDS.get(section, {}), **value}
