@@ -136,3 +136,18 @@ def test_folders_joined_with_plus_are_pooled_into_one_column(two_folders, tmp_pa
     assert compare.parse_group(str(plus)) == (plus,)
     with pytest.raises(ResultsError, match="names no result folder"):
         compare.parse_group("+")
+
+
+def test_steering_counts_only_for_the_stacks_it_changes():
+    """A summary written before `steering` existed counts as "pursuit" (what every MPC stack
+    did then); for idm and learned, which ignore the key, it is no part of the config at all,
+    so their old and new seed chunks pool (and resume)."""
+    from pipeline.results import normalised_run_config
+
+    old, new = {"smoothing": True}, {"smoothing": True, "steering": "plan"}
+    assert normalised_run_config(old, ("mpc-gt",)) == {"smoothing": True, "steering": "pursuit"}
+    assert normalised_run_config(old, ("mpc-gt",)) != normalised_run_config(new, ("mpc-gt",))
+    for stack in ("idm", "learned"):
+        assert normalised_run_config(old, (stack,)) == normalised_run_config(new, (stack,)) == {"smoothing": True}
+    # Comparing two stacks, a key either side ignores is dropped from both (the stack is named).
+    assert normalised_run_config(new, ("idm", "mpc-gt")) == normalised_run_config(old, ("idm", "mpc-gt"))
