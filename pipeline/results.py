@@ -40,9 +40,6 @@ RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "se
                                               "near_zone": "ahead", "near_half_width_m": 2.0}}
 # The same for the stack config's top-level keys (those outside any section).
 RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS = {"steering": "pursuit"}
-# Top-level keys that change nothing for a stack, by stack: `idm` always steers by its plan and
-# `learned` always by pure pursuit, whatever `steering` says (pipeline.stacks.StackConfig).
-KEYS_WITHOUT_EFFECT = {"idm": ("steering",), "learned": ("steering",)}
 
 
 # Stack config keys that say how a run is executed, not what it computes, by config section:
@@ -57,16 +54,17 @@ def normalised_run_config(config: dict | None, stacks: tuple[str | None, ...] = 
     predates filled in as the values its run had (`RUN_DEFAULTS_OF_OLD_RECORDS`,
     `RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS`), so that a folder written before a key existed
     compares equal to a new run of the same settings, and without the keys that do not change
-    what it computes (`EXECUTION_ONLY_KEYS`; `KEYS_WITHOUT_EFFECT` for any of `stacks`: give
-    both sides of a comparison the same stacks, so a comparison of two stacks names the stack,
-    not a key only one of them has)."""
+    what it computes (`EXECUTION_ONLY_KEYS`; `steering` when any of `stacks` has its steering
+    fixed, `pipeline.stacks.FIXED_STEERING`: give both sides of a comparison the same stacks, so
+    a comparison of two stacks names the stack, not a key only one of them has)."""
+    from pipeline.stacks import FIXED_STEERING  # here: pipeline.stacks imports the planners
+
     if not isinstance(config, dict):
         return config
     out = {}
     config = {**RUN_TOP_LEVEL_DEFAULTS_OF_OLD_RECORDS, **config}
-    for stack in stacks:
-        for key in KEYS_WITHOUT_EFFECT.get(stack, ()):
-            config.pop(key, None)
+    if any(stack in FIXED_STEERING for stack in stacks):
+        config.pop("steering", None)
     for section, value in config.items():
         if isinstance(value, dict):
             value = {**RUN_DEFAULTS_OF_OLD_RECORDS.get(section, {}), **value}

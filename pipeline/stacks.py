@@ -215,6 +215,9 @@ class LearnedStackConfig:
 
 SMOOTHING_STARTS = ("command", "profile")  # see StackConfig.smoothing_start
 STEERING_SOURCES = ("plan", "pursuit")  # see StackConfig.steering
+# Stacks whose steering source is their own, whatever StackConfig.steering says: idm's rollout
+# is its command, the learned planner's steering is a finite-difference estimate from waypoints.
+FIXED_STEERING = {"idm": "plan", "learned": "pursuit"}
 
 
 @dataclass(frozen=True)
@@ -290,7 +293,7 @@ class PlannerAgent:
         self.privileged = privileged
         self.needs_sensors = False
         self.smoother = smoother
-        # None: as config.steering says (the MPC stacks); idm and learned pass their own.
+        # None: as config.steering says (the MPC stacks); idm and learned pass their own (FIXED_STEERING).
         self.steer_from_plan = config.steering == "plan" if steer_from_plan is None else steer_from_plan
         self.controller = TrajectoryController(config.controller)
         self._last_control = (0.0, 0.0)
@@ -334,12 +337,14 @@ class PlannerAgent:
         if self.smoother is not None:
             latency["smoothing"] = 1e3 * (time.perf_counter() - t2)
         # Smoothed plans start at the current acceleration: track them by interval (see control()).
-        accel, steer = self.controller.control(pin.ego, traj, interval_feedforward=self.smoother is not None)
+        accel = self.controller.acceleration(pin.ego, traj, interval_feedforward=self.smoother is not None)
         if self.steer_from_plan and np.isfinite(traj.steering[0]):
             # The plan's rollout already follows its path with the simulator's own kinematics:
             # its first steering is the command. Pure pursuit on the plan would cut corners, and
             # at low speed it steered far harder than the plan (StackConfig.steering).
             steer = self.controller.limit_steering(float(traj.steering[0]), pin.ego.speed, pin.ego.steering, traj.dt_s)
+        else:
+            steer = self.controller.pursuit_steering(pin.ego, traj)
         self._last_control = (accel, steer)
         # With smoothing_start "profile", a smoothed profile goes on from its own acceleration at
         # dt; otherwise, and after an unsmoothed plan (held piecewise constant), from the command.
@@ -457,10 +462,10 @@ def build_learned_stack(config: StackConfig, name: str = "learned"):
         from planner.mpc import MpcPlanner
 
         planner = HybridPlanner(planner, MpcPlanner(config.mpc, name=name), name=name)
-    # The hybrid's plans are the MPC's (config.steering decides); the learned planner's steering
-    # is a finite-difference estimate from its waypoints, not a planned input: pure pursuit.
+    # The hybrid's plans are the MPC's (config.steering decides); learned's steering is fixed.
+    fixed = FIXED_STEERING.get(name)
     return LearnedStackAgent(name, perception, planner, config, config.tracker, FeedbackConfig(config.perception.feedback), smoother,
-                             steer_from_plan=None if name == "hybrid" else False)
+                             steer_from_plan=None if fixed is None else fixed == "plan")
 
 
 def full_stack_available(config: StackConfig) -> bool:
@@ -475,7 +480,7 @@ def validate_stack_name(name: str) -> None:
 def build_stack(name: str, config: StackConfig):
     """The Agent for a stack name."""
     if name == "idm":
-        return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True, steer_from_plan=True)
+        return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True, steer_from_plan=FIXED_STEERING["idm"] == "plan")
     if name == "mpc-gt":
         from planner.mpc import MpcPlanner
 

@@ -99,12 +99,11 @@ class TrajectoryController:
         self.config = config or ControllerConfig()
 
     def control(self, ego: EgoState, trajectory: Trajectory, interval_feedforward: bool = False) -> tuple[float, float]:
-        """interval_feedforward: feed forward the plan's mean acceleration over its first
-        interval, (v(dt) - v(0)) / dt, and correct the speed error at t = 0. Use it for plans
-        that start at the vehicle's current acceleration (ruckig-smoothed plans do): there the
-        default form (first-sample acceleration + speed error one step ahead) feeds the last
-        command back with gain 1 + speed_gain * dt > 1, and the acceleration runs away
-        exponentially (measured: 0.4 -> 2.6 m/s^2 in 2 s with a plan asking for less)."""
+        """(acceleration [m/s^2], steering [rad]): `acceleration` and `pursuit_steering`."""
+        return self.acceleration(ego, trajectory, interval_feedforward), self.pursuit_steering(ego, trajectory)
+
+    def pursuit_steering(self, ego: EgoState, trajectory: Trajectory) -> float:
+        """Pure pursuit on the trajectory's path, within `limit_steering` [rad]."""
         cfg = self.config
         pts = np.stack([trajectory.x, trajectory.y], axis=1)
         # Target: the first trajectory point beyond the lookahead distance along the path.
@@ -121,6 +120,16 @@ class TrajectoryController:
             else:
                 target = np.array([np.interp(lookahead, arc, pts[:, 0]), np.interp(lookahead, arc, pts[:, 1])])
             steer = pure_pursuit_steering(ego.x, ego.y, ego.heading, target)
+        return self.limit_steering(steer, ego.speed, ego.steering, trajectory.dt_s)
+
+    def acceleration(self, ego: EgoState, trajectory: Trajectory, interval_feedforward: bool = False) -> float:
+        """interval_feedforward: feed forward the plan's mean acceleration over its first
+        interval, (v(dt) - v(0)) / dt, and correct the speed error at t = 0. Use it for plans
+        that start at the vehicle's current acceleration (ruckig-smoothed plans do): there the
+        default form (first-sample acceleration + speed error one step ahead) feeds the last
+        command back with gain 1 + speed_gain * dt > 1, and the acceleration runs away
+        exponentially (measured: 0.4 -> 2.6 m/s^2 in 2 s with a plan asking for less)."""
+        cfg = self.config
         dt = trajectory.dt_s
         # Feed-forward the planned acceleration of the next interval, correct the speed error one step ahead.
         v_ref = float(np.interp(dt, trajectory.t_s, trajectory.speed))
@@ -130,8 +139,7 @@ class TrajectoryController:
         else:
             a_ff = float(trajectory.acceleration[0])
             accel = a_ff + cfg.speed_gain * (v_ref - ego.speed)
-        accel = float(np.clip(accel, -cfg.accel_max_mps2, cfg.accel_max_mps2))
-        return accel, self.limit_steering(steer, ego.speed, ego.steering, dt)
+        return float(np.clip(accel, -cfg.accel_max_mps2, cfg.accel_max_mps2))
 
     def limit_steering(self, steer: float, speed: float, previous: float | None = None, dt_s: float = 0.1) -> float:
         """steer [rad] clipped to the simulator's range, to the lateral-acceleration limit at
