@@ -144,6 +144,16 @@ def bench_near_field_switch(scenario: str = "highway-dense", seed: int = 369, st
                         repeats, events=("near_field_detection",))
 
 
+
+def bench_steering_switch(scenario: str = "highway", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
+    """What `steering = "plan"` (stop 42's default: the plan's own first steering is commanded)
+    costs the `full` step against `"pursuit"` (pure pursuit on the plan), `bench_switch`. Per
+    frame the switch only picks the commanded steering (pure pursuit is computed only under
+    `"pursuit"`), but the plans differ from the first frame the car steers differently, so the
+    planner stage is reported too; same_driving is expected to be false."""
+    return bench_switch(("steering=pursuit",), ("steering=plan",), scenario, seed, steps, repeats,
+                        stages=("total", "planner"))
+
 MPC_PROBLEMS = Path(__file__).resolve().parent.parent / "results" / "mpc_bench" / "problems.pkl"
 MPC_RECORD_SCENARIOS = ("highway-dense", "merge", "roundabout", "intersection-left")
 MPC_KEYS = ("sqp_osqp_median_ms", "sqp_osqp_p95_ms", "ipopt_median_ms", "ipopt_p95_ms", "speedup_median", "speedup_p95",
@@ -213,6 +223,7 @@ def run_bench(out: Path, quick: bool = False) -> dict:
         result["lane_change_switches"] = bench_lane_change_switches(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["ego_overlap_switch"] = bench_ego_overlap_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
         result["near_field_switch"] = bench_near_field_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
+        result["steering_switch"] = bench_steering_switch(steps=40 if quick else 150, repeats=1 if quick else 2)
     write_json(out / "bench.json", result)
     (out / "bench.md").write_text(markdown(result))
     return result

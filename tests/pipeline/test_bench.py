@@ -4,7 +4,7 @@ bench, not tests)."""
 import numpy as np
 
 from pipeline.bench import (bench_crossing_switch, bench_ego_overlap_switch, bench_lane_change_switches, bench_near_field_switch,
-                            bench_threads_switch, machine_description)
+                            bench_steering_switch, bench_threads_switch, machine_description)
 
 
 def test_crossing_switch_case_reports_both_settings():
@@ -40,6 +40,15 @@ def test_near_field_switch_case_counts_the_frames_the_near_field_kept_a_detectio
     assert 0 < out["on_tracker_median_ms"] <= out["on_tracker_p95_ms"]
     # On, a detection scored in [0.2, 0.35) within 15 m reaches the tracker in the first frames.
     assert out["frames_off"] == 4 and 1 <= out["on_frames_with:near_field_detection"] <= 4
+
+
+def test_steering_switch_case_times_both_steering_sources_and_the_planner_stage():
+    out = bench_steering_switch(steps=3, repeats=1)
+    assert out["scenario"] == "highway" and out["frames_each"] == out["frames_off"] == 3
+    for key in ("off", "on"):
+        for stage in ("total", "planner"):
+            assert 0 < out[f"{key}_{stage}_median_ms"] <= out[f"{key}_{stage}_p95_ms"]
+    assert np.isclose(out["step_ratio_median"], out["on_total_median_ms"] / out["off_total_median_ms"])
 
 
 def test_threads_switch_case_drives_the_same_with_one_and_auto_threads():
