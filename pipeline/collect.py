@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import functools
+import json
 import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,10 +13,10 @@ from tqdm import tqdm
 
 from pipeline.config import to_dict
 from pipeline.evaluate import load_stack_config, validate_run_arguments
-from pipeline.results import package_versions
+from pipeline.results import describe_differences, normalised_run_config, package_versions
 from pipeline.stacks import StackConfig, build_stack
 from sims.camera import CameraRig
-from sims.recorder import DatasetWriter, EpisodeBuffer, camera_sensor_fn, episode_arrays, episode_name
+from sims.recorder import DatasetError, DatasetWriter, EpisodeBuffer, camera_sensor_fn, episode_arrays, episode_name
 from sims.runner import run_episode
 from sims.scenarios import get_scenario
 
@@ -64,6 +65,25 @@ def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None
     return scenario, seed, episode_arrays(buffer), extra
 
 
+def check_same_settings(manifest: dict, config: dict, expert: str, path: Path) -> None:
+    """A resumed collection must drive as the episodes already recorded did: refuse one whose stack
+    config differs from the manifest's "config" (the expert's behaviour is the data: e.g. episodes
+    steered by pure pursuit and by the plan's own steering would mix under one manifest). Compared
+    as `egoflow evaluate` compares a resumed run (`pipeline.results.normalised_run_config`: a
+    manifest written before a key existed counts as that key's old value; perception.threads, and
+    `steering` for an expert whose steering is fixed, are not compared). A manifest without
+    "config" predates its recording and is not compared. The camera rig and the expert are checked
+    by `sims.recorder.DatasetWriter`, with their own messages."""
+    recorded = manifest.get("config")
+    if recorded is None:
+        return
+    before = normalised_run_config(json.loads(json.dumps(recorded)), (expert,))
+    now = normalised_run_config(json.loads(json.dumps(config)), (expert,))
+    if before != now:
+        raise DatasetError(f"{path}: recorded with other settings ({describe_differences(before, now)}); "
+                           "resume with the settings it was recorded with, or write to another --out")
+
+
 def run_collect(req: CollectRequest, progress: bool = True) -> dict:
     validate_run_arguments(req.scenarios, req.episodes, req.seed, req.workers, req.max_steps)
     expert = req.expert or DEFAULT_EXPERT
@@ -73,6 +93,7 @@ def run_collect(req: CollectRequest, progress: bool = True) -> dict:
     meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert, "privileged_expert": expert in EXPERTS,
             "config": to_dict(config)}
     writer = DatasetWriter(req.out, config.camera, meta)
+    check_same_settings(writer.manifest, meta["config"], expert, writer.manifest_path)
     done = writer.done()
     jobs = [(s, req.seed + e) for s in req.scenarios for e in range(req.episodes) if episode_name(s, req.seed + e) not in done]
     bar = tqdm(total=len(jobs), desc="collect", unit="episode", disable=not progress)

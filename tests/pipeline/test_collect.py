@@ -65,11 +65,34 @@ def test_interrupted_collect_resumes(tmp_path):
     with pytest.raises(DatasetError, match=r"recorded with expert 'mpc-gt', not 'idm'; resume with --expert mpc-gt"):
         run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=12, expert="idm"), progress=False)
     assert [e["name"] for e in read_manifest(out)["episodes"]] == names
+    # And resuming with another stack setting: the expert would drive differently from the
+    # episodes already there (here the steering source, stop 42's default change).
+    with pytest.raises(DatasetError, match=r"recorded with other settings \(steering \('plan' -> 'pursuit'\)\)"):
+        run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=12, overrides=("steering=pursuit",)), progress=False)
+    assert [e["name"] for e in read_manifest(out)["episodes"]] == names
+    # Not over a key that only says how the run is executed.
+    assert [e["name"] for e in run_collect(CollectRequest(("highway",), 2, 0, out, max_steps=12, overrides=("perception.threads=1",)),
+                                           progress=False)["episodes"]] == names
+    # A manifest written before the steering key existed was steered by pure pursuit: it resumes
+    # with that setting and is refused with today's default.
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["config"]["steering"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match=r"steering \('pursuit' -> 'plan'\)"):
+        _collect(out, episodes=2)
+    assert [e["name"] for e in run_collect(CollectRequest(("highway",), 2, 0, out, max_steps=12, overrides=("steering=pursuit",)),
+                                           progress=False)["episodes"]] == names
+    # An idm dataset's steering is the plan's whatever the key says: not compared.
+    idm = tmp_path / "idm"
+    run_collect(CollectRequest(("highway",), 1, 0, idm, max_steps=6, expert="idm"), progress=False)
+    assert len(run_collect(CollectRequest(("highway",), 1, 0, idm, max_steps=6, expert="idm", overrides=("steering=pursuit",)),
+                           progress=False)["episodes"]) == 1
     # A manifest written before supersampling existed resumes as one ray per pixel.
     manifest = json.loads((out / "manifest.json").read_text())
     del manifest["camera"]["supersample"]
     (out / "manifest.json").write_text(json.dumps(manifest))
-    assert [e["name"] for e in _collect(out, episodes=2)["episodes"]] == names
+    assert [e["name"] for e in run_collect(CollectRequest(("highway",), 2, 0, out, max_steps=12, overrides=("steering=pursuit",)),
+                                           progress=False)["episodes"]] == names
 
 
 def test_expert_choice_route_ahead_and_bad_expert(tmp_path):
