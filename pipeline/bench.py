@@ -144,7 +144,6 @@ def bench_near_field_switch(scenario: str = "highway-dense", seed: int = 369, st
                         repeats, events=("near_field_detection",))
 
 
-
 def bench_steering_switch(scenario: str = "highway", seed: int = 0, steps: int = 150, repeats: int = 2) -> dict:
     """What `steering = "plan"` (stop 42's default: the plan's own first steering is commanded)
     costs the `full` step against `"pursuit"` (pure pursuit on the plan), `bench_switch`. Per
@@ -153,6 +152,7 @@ def bench_steering_switch(scenario: str = "highway", seed: int = 0, steps: int =
     planner stage is reported too; same_driving is expected to be false."""
     return bench_switch(("steering=pursuit",), ("steering=plan",), scenario, seed, steps, repeats,
                         stages=("total", "planner"))
+
 
 MPC_PROBLEMS = Path(__file__).resolve().parent.parent / "results" / "mpc_bench" / "problems.pkl"
 MPC_RECORD_SCENARIOS = ("highway-dense", "merge", "roundabout", "intersection-left")

@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from pipeline.config import to_dict
 from pipeline.evaluate import load_stack_config, validate_run_arguments
-from pipeline.results import describe_differences, normalised_run_config, package_versions
+from pipeline.results import flat_keys, normalised_run_config, package_versions
 from pipeline.stacks import StackConfig, build_stack
 from sims.camera import CameraRig
 from sims.recorder import DatasetError, DatasetWriter, EpisodeBuffer, camera_sensor_fn, episode_arrays, episode_name
@@ -65,23 +65,41 @@ def _record(scenario: str, seed: int, config: StackConfig, max_steps: int | None
     return scenario, seed, episode_arrays(buffer), extra
 
 
-def check_same_settings(manifest: dict, config: dict, expert: str, path: Path) -> None:
+def _set_value(value) -> str:
+    """A config value as `--set KEY=VALUE` spells it (TOML: true/false, numbers, bare strings)."""
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def check_same_settings(manifest: dict, config: dict, expert: str, max_steps: int | None, path: Path) -> None:
     """A resumed collection must drive as the episodes already recorded did: refuse one whose stack
     config differs from the manifest's "config" (the expert's behaviour is the data: e.g. episodes
-    steered by pure pursuit and by the plan's own steering would mix under one manifest). Compared
-    as `egoflow evaluate` compares a resumed run (`pipeline.results.normalised_run_config`: a
-    manifest written before a key existed counts as that key's old value; perception.threads, and
-    `steering` for an expert whose steering is fixed, are not compared). A manifest without
-    "config" predates its recording and is not compared. The camera rig and the expert are checked
-    by `sims.recorder.DatasetWriter`, with their own messages."""
+    steered by pure pursuit and by the plan's own steering would mix under one manifest), or whose
+    --max-steps differs from the manifest's. The configs are normalised as `egoflow evaluate`
+    normalises a resumed run's (`pipeline.results.normalised_run_config`: a key in its table of
+    old records counts as its old value; perception.threads, and `steering` for an expert whose
+    steering is fixed, are not compared). Only keys both sides have are compared: a key the
+    manifest predates and the table does not list has no known value there, and a key that no
+    longer exists cannot be set now (stop 43's review: manifests of the first stops were otherwise
+    refused with no --set to resume them). A manifest without "config" (or "max_steps") predates
+    its recording and is not compared there. The camera rig and the expert are checked by
+    `sims.recorder.DatasetWriter`, with their own messages."""
+    if "max_steps" in manifest and manifest["max_steps"] != max_steps:
+        raise DatasetError(f"{path}: recorded with --max-steps {manifest['max_steps']}, not {max_steps}; "
+                           "resume with the same --max-steps, or write to another --out")
     recorded = manifest.get("config")
     if recorded is None:
         return
-    before = normalised_run_config(json.loads(json.dumps(recorded)), (expert,))
-    now = normalised_run_config(json.loads(json.dumps(config)), (expert,))
-    if before != now:
-        raise DatasetError(f"{path}: recorded with other settings ({describe_differences(before, now)}); "
-                           "resume with the settings it was recorded with, or write to another --out")
+    if not isinstance(recorded, dict):
+        raise DatasetError(f"{path}: corrupt \"config\" (expected a JSON object, got {type(recorded).__name__})")
+    before = flat_keys(normalised_run_config(recorded, (expert,)))
+    now = flat_keys(normalised_run_config(json.loads(json.dumps(config)), (expert,)))
+    differing = sorted(k for k in before.keys() & now.keys() if before[k] != now[k])
+    if differing:
+        shown = "; ".join(f"{k} = {now[k]!r} now but {before[k]!r} in the dataset" for k in differing[:3])
+        more = f" and {len(differing) - 3} more" if len(differing) > 3 else ""
+        sets = " ".join(f"--set {k}={_set_value(before[k])}" for k in differing)
+        raise DatasetError(f"{path}: recorded with other stack settings ({shown}{more}); "
+                           f"resume with {sets}, or write to another --out")
 
 
 def run_collect(req: CollectRequest, progress: bool = True) -> dict:
@@ -91,9 +109,9 @@ def run_collect(req: CollectRequest, progress: bool = True) -> dict:
         raise ValueError(f"--expert must be one of {', '.join(DRIVERS)}; got '{expert}'")
     config = load_stack_config(req.config_path, req.overrides)
     meta = {"versions": package_versions(), "seed": req.seed, "scenarios": list(req.scenarios), "expert": expert, "privileged_expert": expert in EXPERTS,
-            "config": to_dict(config)}
+            "config": to_dict(config), "max_steps": req.max_steps}
     writer = DatasetWriter(req.out, config.camera, meta)
-    check_same_settings(writer.manifest, meta["config"], expert, writer.manifest_path)
+    check_same_settings(writer.manifest, meta["config"], expert, req.max_steps, writer.manifest_path)
     done = writer.done()
     jobs = [(s, req.seed + e) for s in req.scenarios for e in range(req.episodes) if episode_name(s, req.seed + e) not in done]
     bar = tqdm(total=len(jobs), desc="collect", unit="episode", disable=not progress)

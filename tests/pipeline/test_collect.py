@@ -66,22 +66,37 @@ def test_interrupted_collect_resumes(tmp_path):
         run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=12, expert="idm"), progress=False)
     assert [e["name"] for e in read_manifest(out)["episodes"]] == names
     # And resuming with another stack setting: the expert would drive differently from the
-    # episodes already there (here the steering source, stop 42's default change).
-    with pytest.raises(DatasetError, match=r"recorded with other settings \(steering \('plan' -> 'pursuit'\)\)"):
+    # episodes already there (here the steering source, stop 42's default change). The message
+    # says which side is the dataset's and how to resume.
+    with pytest.raises(DatasetError, match=r"recorded with other stack settings \(steering = 'pursuit' now but 'plan' in the "
+                                           r"dataset\); resume with --set steering=plan, or write to another --out"):
         run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=12, overrides=("steering=pursuit",)), progress=False)
+    # Or with another step cap (episode lengths would mix).
+    with pytest.raises(DatasetError, match=r"recorded with --max-steps 12, not 13"):
+        run_collect(CollectRequest(("highway",), 3, 0, out, max_steps=13), progress=False)
     assert [e["name"] for e in read_manifest(out)["episodes"]] == names
     # Not over a key that only says how the run is executed.
     assert [e["name"] for e in run_collect(CollectRequest(("highway",), 2, 0, out, max_steps=12, overrides=("perception.threads=1",)),
                                            progress=False)["episodes"]] == names
+    manifest = json.loads((out / "manifest.json").read_text())
     # A manifest written before the steering key existed was steered by pure pursuit: it resumes
     # with that setting and is refused with today's default.
-    manifest = json.loads((out / "manifest.json").read_text())
-    del manifest["config"]["steering"]
-    (out / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(DatasetError, match=r"steering \('pursuit' -> 'plan'\)"):
+    old = json.loads(json.dumps(manifest))
+    del old["config"]["steering"]
+    # Keys it predates with no known old value, or that no longer exist, are not compared (the
+    # first stops' manifests could otherwise never be resumed), nor is a step cap it never recorded.
+    del old["config"]["smoothing_start"], old["max_steps"]
+    old["config"]["idm"]["lookahead_time_s"] = 1.0
+    (out / "manifest.json").write_text(json.dumps(old))
+    with pytest.raises(DatasetError, match=r"steering = 'plan' now but 'pursuit' in the dataset\); resume with --set steering=pursuit"):
         _collect(out, episodes=2)
     assert [e["name"] for e in run_collect(CollectRequest(("highway",), 2, 0, out, max_steps=12, overrides=("steering=pursuit",)),
                                            progress=False)["episodes"]] == names
+    # A corrupt config is named, not a traceback.
+    (out / "manifest.json").write_text(json.dumps({**manifest, "config": "garbled"}))
+    with pytest.raises(DatasetError, match=r'corrupt "config" \(expected a JSON object, got str\)'):
+        _collect(out, episodes=2)
+    (out / "manifest.json").write_text(json.dumps(manifest))
     # An idm dataset's steering is the plan's whatever the key says: not compared.
     idm = tmp_path / "idm"
     run_collect(CollectRequest(("highway",), 1, 0, idm, max_steps=6, expert="idm"), progress=False)
@@ -91,8 +106,23 @@ def test_interrupted_collect_resumes(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     del manifest["camera"]["supersample"]
     (out / "manifest.json").write_text(json.dumps(manifest))
-    assert [e["name"] for e in run_collect(CollectRequest(("highway",), 2, 0, out, max_steps=12, overrides=("steering=pursuit",)),
-                                           progress=False)["episodes"]] == names
+    assert [e["name"] for e in _collect(out, episodes=2)["episodes"]] == names
+
+
+def test_resume_refusal_from_the_cli_is_one_line_and_exit_2(tmp_path, capsys):
+    from pipeline.cli import main
+
+    args = ["collect", "--scenario", "highway", "--episodes", "1", "--seed", "0", "--max-steps", "4", "--no-progress",
+            "--out", str(tmp_path / "c")]
+    assert main(args) == 0
+    capsys.readouterr()
+    # A camera change and a steering change together: the rig's message, checked first.
+    assert main([*args, "--set", "steering=pursuit", "--set", "camera.supersample=3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another camera rig" in err[0]
+    assert main([*args, "--set", "steering=pursuit"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "resume with --set steering=plan" in err[0]
 
 
 def test_expert_choice_route_ahead_and_bad_expert(tmp_path):
