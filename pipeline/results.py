@@ -35,7 +35,7 @@ class ResultsError(ValueError):
 # per pixel).
 RUN_DEFAULTS_OF_OLD_RECORDS = {"run": {"ground_truth_crossing_modes": False, "settle_lane_changes": False}, "camera": RIG_DEFAULTS_OF_OLD_RECORDS,
                                "tracker": {"yaw_flip_correction": False, "report_first_frame": False},
-                               "mpc": {"hold_lane_change": False},
+                               "mpc": {"hold_lane_change": False, "clearance": {"oriented_extents": False}},
                                "perception": {"clear_ego_overlap": False, "near_range_m": 0.0, "near_score_threshold": 0.2,
                                               "near_zone": "ahead", "near_half_width_m": 2.0}}
 # The same for the stack config's top-level keys (those outside any section).
@@ -67,10 +67,22 @@ def normalised_run_config(config: dict | None, stacks: tuple[str | None, ...] = 
         config.pop("steering", None)
     for section, value in config.items():
         if isinstance(value, dict):
-            value = {**RUN_DEFAULTS_OF_OLD_RECORDS.get(section, {}), **value}
+            value = _with_defaults(value, RUN_DEFAULTS_OF_OLD_RECORDS.get(section, {}))
             for key in EXECUTION_ONLY_KEYS.get(section, ()):
                 value.pop(key, None)
         out[section] = value
+    return out
+
+
+def _with_defaults(value: dict, defaults: dict) -> dict:
+    """value with the keys of defaults it lacks filled in, into nested sections too (a key of
+    mpc.clearance added later is a key of a section inside a section)."""
+    out = dict(value)
+    for key, default in defaults.items():
+        if key not in out:
+            out[key] = default
+        elif isinstance(default, dict) and isinstance(out[key], dict):
+            out[key] = _with_defaults(out[key], default)
     return out
 
 

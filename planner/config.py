@@ -103,11 +103,22 @@ class ClearanceConfig:
     headway_s: float = 0.8
     edge_margin_m: float = 0.2
     headway_speed: str = "current"
+    # oriented_extents: size each keep-out for the two cars' relative heading as well. The sums
+    # of half-sizes fit two cars pointing the same way only: across a car crossing at 90 degrees
+    # the keep-out is 2.4 m where the cars touch at 3.5 m (stop 38), and `mpc-gt` crept into
+    # standing crossing cars at junctions, touching at 3.7-3.8 m centre distance
+    # (intersection-straight 472 and 479, stop 43). On: the extents of the ego's box turned by the
+    # relative heading (the reference's heading at the stage of closest nominal approach against
+    # the forecast's heading there) along and across the obstacle, each never below the sum of
+    # half-sizes (grow only: no keep-out gets smaller than before).
+    oriented_extents: bool = False
 
     def __post_init__(self) -> None:
         p = ""  # from_dict prefixes the section path
         _check(self.headway_speed in ("plan", "current"), p + "headway_speed",
                f"must be 'plan' or 'current'; got {self.headway_speed!r}")
+        _check(isinstance(self.oriented_extents, bool), p + "oriented_extents",
+               f"must be true or false; got {self.oriented_extents!r}")
         _check(isinstance(self.max_slots, int) and not isinstance(self.max_slots, bool) and 1 <= self.max_slots <= 32,
                p + "max_slots", f"must be an int in [1, 32]; got {self.max_slots!r}")
         _positive(self, "range_m", prefix=p)

@@ -155,6 +155,18 @@ class _ParamLayout:
         return sum(self.sizes.values())
 
 
+def oriented_half_extents(ob: Obstacle, ego: EgoState, relative_heading: float) -> tuple[float, float]:
+    """Half-sizes [m] of the two cars' summed boxes along and across the obstacle's heading, with
+    the ego's box turned by relative_heading [rad] against it: the obstacle's half-length
+    (half-width) plus the ego box's half-extent along (across) that axis, each at least the plain
+    sums of half-sizes (`ClearanceConfig.oriented_extents`). At 0 or pi these are the plain sums;
+    at 90 degrees two 5 x 2 m cars give (5.0, 3.5) where the plain sums give (5.0, 2.0)."""
+    c, s = abs(math.cos(relative_heading)), abs(math.sin(relative_heading))
+    along = 0.5 * ob.length + 0.5 * (c * ego.length + s * ego.width)
+    across = 0.5 * ob.width + 0.5 * (s * ego.length + c * ego.width)
+    return max(along, 0.5 * (ob.length + ego.length)), max(across, 0.5 * (ob.width + ego.width))
+
+
 def _forecast_track(ob: Obstacle, f_idx: int, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Positions (N, 2) [m] and headings (N,) [rad] of forecast f_idx at k dt, k = 1..N.
     Beyond the forecast's end, continues at its last velocity (np.interp would freeze it)."""
@@ -879,9 +891,13 @@ def build_problem(nlp: MpcNlp, inp: PlanningInput, reference: LanePath) -> Probl
             if ob.forecasts:
                 notes.append(f"obstacle {ob.obstacle_id}: non-finite forecasts replaced by constant velocity")
         for j, xy, head, prob in tracks:
-            d = float(np.min(np.hypot(*(xy - nominal_xy[1:]).T)))
-            if d <= cl.range_m:
-                candidates.append((d, ob.obstacle_id, j, xy, head, float(np.clip(prob, 0.0, 1.0)), half_long, half_lat))
+            dist = np.hypot(*(xy - nominal_xy[1:]).T)
+            k = int(np.argmin(dist))
+            if dist[k] <= cl.range_m:
+                hl, hw = half_long, half_lat
+                if cl.oriented_extents:
+                    hl, hw = oriented_half_extents(ob, ego, float(ref_heading[k + 1] - head[k]))
+                candidates.append((float(dist[k]), ob.obstacle_id, j, xy, head, float(np.clip(prob, 0.0, 1.0)), hl, hw))
     candidates.sort(key=lambda c: (c[0], -c[5]))
     if len(candidates) > m:
         notes.append(f"{len(candidates) - m} obstacle forecasts beyond the {m} slots ignored (farthest first)")

@@ -653,3 +653,53 @@ def test_a_current_lane_that_does_not_clear_either_leaves_the_lane_change_to_its
 def test_hold_lane_change_must_be_a_bool():
     with pytest.raises(ValueError, match="hold_lane_change"):
         MpcConfig(hold_lane_change="yes")
+
+
+def test_oriented_half_extents_are_the_plain_sums_along_the_way_and_grow_across():
+    from planner.mpc import oriented_half_extents
+    from planner.types import Obstacle
+
+    car = Obstacle(1, 0.0, 0.0, 0.0, 5.0, 2.0, 0.0, 0.0, ())
+    ego = EgoState(0.0, 0.0, 0.0, 0.0)
+    assert np.allclose(oriented_half_extents(car, ego, 0.0), (5.0, 2.0))
+    assert np.allclose(oriented_half_extents(car, ego, np.pi), (5.0, 2.0))
+    # Crossing at 90 degrees: the ego's 5 m length lies across the car (1 + 2.5); along it the
+    # plain sum (5.0) is kept, never less (grow only).
+    assert np.allclose(oriented_half_extents(car, ego, np.pi / 2), (5.0, 3.5))
+    assert np.allclose(oriented_half_extents(car, ego, -np.pi / 2), (5.0, 3.5))
+    c = np.cos(np.pi / 4)
+    assert np.allclose(oriented_half_extents(car, ego, np.pi / 4), (5.0, 1.0 + 0.5 * c * 7.0))
+
+
+@pytest.mark.parametrize("oriented", [False, True])
+def test_a_stop_before_a_standing_crossing_car_clears_its_box_only_with_oriented_extents(oriented):
+    """A car standing across the ego's lane 8 m ahead (its heading 90 degrees to the lane), the
+    ego at 3 m/s: the plain keep-out is 2**0.25 x 2 m across the car, so the plan (after the stop
+    check) ends with the ego's nose inside the car's box; with `clearance.oriented_extents` the
+    keep-out across it is 2**0.25 x 3.5 m and no stage's box overlaps (stop 43: mpc-gt crept into
+    standing crossing cars at junctions)."""
+    import math
+
+    from planner.types import Forecast, Obstacle, boxes_overlap
+
+    n = 30
+    car = Obstacle(5, 8.0, 4.0, math.pi / 2, 5.0, 2.0, 0.0, 0.0,
+                   (Forecast(np.tile([8.0, 4.0], (n, 1)), np.full(n, math.pi / 2), 1.0, 0.1),))
+    cfg = make_config(time_budget_ms=1e4)
+    cfg = dataclasses.replace(cfg, clearance=dataclasses.replace(cfg.clearance, oriented_extents=oriented))
+    res = MpcPlanner(cfg).plan(_inp(ego=EgoState(0.0, 4.0, 0.0, 3.0), obstacles=[car]))
+    assert res.status in SOLVED
+    traj = res.trajectory
+    overlaps = [boxes_overlap((traj.x[k], traj.y[k], traj.heading[k], 5.0, 2.0), (8.0, 4.0, math.pi / 2, 5.0, 2.0))
+                for k in range(len(traj.x))]
+    if oriented:
+        assert not any(overlaps) and traj.x.max() < 4.5  # the cars touch at a 3.5 m gap of centres
+    else:
+        assert any(overlaps)  # the defect the flag mends: the test can fail
+
+
+def test_oriented_extents_must_be_a_bool():
+    from planner.config import ClearanceConfig
+
+    with pytest.raises(ValueError, match="oriented_extents: must be true or false"):
+        ClearanceConfig(oriented_extents="yes")
