@@ -110,8 +110,11 @@ class ClearanceConfig:
     # (intersection-straight 472 and 479, stop 43). On: the extents of the ego's box turned by the
     # relative heading (the reference's heading at the stage of closest nominal approach against
     # the forecast's heading there) along and across the obstacle, each never below the sum of
-    # half-sizes (grow only: no keep-out gets smaller than before).
-    oriented_extents: bool = False
+    # half-sizes (grow only: no keep-out gets smaller than before). On since stop 43, by a rule
+    # written before its runs (README "Measured results"): summed over `mpc-gt` (160 paired
+    # episodes, seeds 470-489) and `full` (80, seeds 470-479) 6 crashes against 12, route
+    # completion -0.001 and -0.006; `mpc-gt`'s intersection-straight crashes 4 -> 0.
+    oriented_extents: bool = True
 
     def __post_init__(self) -> None:
         p = ""  # from_dict prefixes the section path
