@@ -236,7 +236,11 @@ def test_full_stack_with_lane_snap_plans_around_lane_centred_cars():
             return dets
 
     def lane_offsets(overrides):
-        config = load_stack_config(None, ("mpc.solver.compile_functions=false",) + overrides)
+        # The scripted forecast runs at 45 degrees to the lane (x and y grow together), so with
+        # the keep-outs sized for the relative heading (mpc.clearance.oriented_extents) the ego
+        # swerves from it within these frames, and the offsets measured from the lane centres move
+        # with the ego; this test is about the snapping, so the keep-outs stay the plain ones.
+        config = load_stack_config(None, ("mpc.solver.compile_functions=false", "mpc.clearance.oriented_extents=false") + overrides)
         agent = FullStackAgent("full", OffCentre(), MpcPlanner(config.mpc), config, config.tracker, FeedbackConfig(True))
         record = run_episode(get_scenario("highway"), agent, seed=0, sensor_fn=agent.sensor_fn, max_steps=4)
         ys = np.array([box[1] for f in record.frames for box in f.perceived])
