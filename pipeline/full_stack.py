@@ -343,12 +343,11 @@ class FullStackAgent(PlannerAgent):
     """Implements sims.runner.Agent: non-privileged, needs the camera frames; obstacles come
     from perception + tracking instead of ground truth."""
 
-    def __init__(self, name: str, perception, planner, config: StackConfig, tracker_config: TrackerConfig, feedback: FeedbackConfig, smoother=None,
-                 steer_from_plan: bool | None = None) -> None:
+    def __init__(self, name: str, perception, planner, config: StackConfig, tracker_config: TrackerConfig, feedback: FeedbackConfig, smoother=None) -> None:
         from sims.camera import CameraRig
         from sims.recorder import camera_sensor_fn
 
-        super().__init__(name, planner, config, privileged=False, smoother=smoother, steer_from_plan=steer_from_plan)
+        super().__init__(name, planner, config, privileged=False, smoother=smoother)
         self.needs_sensors = True
         self.perception = perception
         self.tracker = Tracker(tracker_config)

@@ -285,7 +285,6 @@ class PlannerAgent:
         config: StackConfig,
         privileged: bool,
         smoother: TrajectorySmoother | None = None,
-        steer_from_plan: bool | None = None,
     ) -> None:
         self.name = name
         self.planner = planner
@@ -293,8 +292,8 @@ class PlannerAgent:
         self.privileged = privileged
         self.needs_sensors = False
         self.smoother = smoother
-        # None: as config.steering says (the MPC stacks); idm and learned pass their own (FIXED_STEERING).
-        self.steer_from_plan = config.steering == "plan" if steer_from_plan is None else steer_from_plan
+        # config.steering decides for the MPC stacks; idm and learned steer their own way (FIXED_STEERING).
+        self.steer_from_plan = FIXED_STEERING.get(name, config.steering) == "plan"
         self.controller = TrajectoryController(config.controller)
         self._last_control = (0.0, 0.0)
         # [m/s^2] where the next frame's jerk-limited profile starts (StackConfig.smoothing_start).
@@ -462,10 +461,9 @@ def build_learned_stack(config: StackConfig, name: str = "learned"):
         from planner.mpc import MpcPlanner
 
         planner = HybridPlanner(planner, MpcPlanner(config.mpc, name=name), name=name)
-    # The hybrid's plans are the MPC's (config.steering decides); learned's steering is fixed.
-    fixed = FIXED_STEERING.get(name)
-    return LearnedStackAgent(name, perception, planner, config, config.tracker, FeedbackConfig(config.perception.feedback), smoother,
-                             steer_from_plan=None if fixed is None else fixed == "plan")
+    # The hybrid's plans are the MPC's (config.steering decides); learned's steering is fixed
+    # (FIXED_STEERING, by the agent's name).
+    return LearnedStackAgent(name, perception, planner, config, config.tracker, FeedbackConfig(config.perception.feedback), smoother)
 
 
 def full_stack_available(config: StackConfig) -> bool:
@@ -480,7 +478,7 @@ def validate_stack_name(name: str) -> None:
 def build_stack(name: str, config: StackConfig):
     """The Agent for a stack name."""
     if name == "idm":
-        return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True, steer_from_plan=FIXED_STEERING["idm"] == "plan")
+        return PlannerAgent("idm", IdmPlanner(config.idm), config, privileged=True)
     if name == "mpc-gt":
         from planner.mpc import MpcPlanner
 

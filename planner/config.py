@@ -82,7 +82,8 @@ class ClearanceConfig:
 
     Each obstacle-forecast pair gets a keep-out superellipse (exponent 4) around its predicted
     centre, aligned with its heading, that contains the Minkowski sum of both boxes
-    (semi-axes 2**0.25 x the sums of half-sizes) plus margins: margin_long_m [m] at both ends, and a
+    (semi-axes 2**0.25 x the sums of half-sizes, grown for the cars' relative heading with
+    oriented_extents, see below) plus margins: margin_long_m [m] at both ends, and a
     headway on the end facing the ego: headway_s x ego speed [m] behind a car ahead of the ego,
     headway_s / 2 x its speed in front of a car behind it; margin_lat_m [m] across.
     headway_speed: which ego speed the headway behind a car ahead scales with: "current" (the

@@ -1289,11 +1289,13 @@ class MpcPlanner:
         YIELD_MIN_MODE_PROBABILITY, and every obstacle's first. axes_scale: the superellipse's
         semi-axes (already through the summed box's corners) times this, a margin (`_escape`).
 
-        The box is the keep-out's shape without margins: both cars' half-lengths along the
-        obstacle's heading, their half-widths across it. That is the Minkowski sum only for
-        cars pointing the same way; for a car crossing at 90 degrees it is too short across
-        (2.4 m where the cars reach 3.5 m) and too long along (found in review). So a stopping
-        plan "clear" of a crossing car can still touch it. Tried at stop 39 and reverted: this
+        The box is the keep-out's shape without margins: with `clearance.oriented_extents` off,
+        both cars' half-lengths along the obstacle's heading and their half-widths across it,
+        the Minkowski sum only for cars pointing the same way (for a car crossing at 90 degrees
+        too short across, 2.4 m where the cars reach 3.5 m, and too long along: a stopping plan
+        "clear" of a crossing car could still touch it); with it on (the default), those sums
+        grown to the ego box's extents at the relative heading (`oriented_half_extents`), so
+        across a crossing car it reaches 2**0.25 x 3.5 m (still too long along). Tried at stop 39 and reverted: this
         test OR the two cars' oriented boxes overlapping at each stage (their planned and
         forecast headings, `planner.types.oriented_boxes_overlap`), with `_escape`'s margin
         dropped for it. `mpc-gt` crashed 6 of 160 against 6, `full` 6 of 80 against 2 (the four
